@@ -1,0 +1,74 @@
+# opal_jax — every target creates .venv and installs into it when missing, so a fresh
+# machine needs only Python 3.12 (found on PATH or under pyenv).
+PY312 ?= $(shell command -v python3.12 2>/dev/null || ls /root/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | head -n1)
+VENV  := .venv
+PY    := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+RUN   := $(PY) -m opal_jax
+
+# Overridable knobs (see README): ENV, METHOD, SEEDS, DATASET, N, SEED, OUT, ARGS
+ENV     ?= pointmaze-umaze-diverse
+METHOD  ?= cql_opal
+SEEDS   ?= 0
+N       ?=
+SEED    ?= 0
+DATASET ?= data/$(ENV).hdf5
+ARGS    ?=
+N_DEMOS ?= 10
+REWARD  ?= sparse
+DEVICES ?= 1
+
+.PHONY: help install demo test test-fast lint data expert pretrain offline table imitation online bench clean
+
+help:
+	@echo "make demo      full CPU pipeline on the built-in default (pointmaze umaze)"
+	@echo "make test      the test suite (CPU)"
+	@echo "make data ENV=pointmaze-medium-diverse N=100000"
+	@echo "make pretrain DATASET=data/x.hdf5 ARGS='--num-updates 2000'"
+	@echo "make offline ENV=... METHOD=cql_opal|cql|iql|bc SEEDS=0,1,2,3"
+	@echo "make table | make imitation | make online | make expert | make bench | make lint"
+
+$(STAMP): pyproject.toml
+	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (set PY312=/path/to/python3.12)"; exit 1; }
+	@test -x $(PY) || $(PY312) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(RUN) demo $(ARGS)
+
+test: $(STAMP)
+	XLA_FLAGS="--xla_cpu_multi_thread_eigen=false $(XLA_FLAGS)" $(PY) -m pytest -q tests $(ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check opal_jax tests experiments benchmarks
+
+data: $(STAMP)
+	$(RUN) data generate --env $(ENV) --seed $(SEED) $(if $(N),--num-transitions $(N)) $(ARGS)
+
+expert: $(STAMP)
+	$(RUN) expert $(ARGS)
+
+pretrain: $(STAMP)
+	$(RUN) pretrain --dataset $(DATASET) --seeds $(SEEDS) --devices $(DEVICES) $(ARGS)
+
+offline: $(STAMP)
+	$(RUN) offline --env $(ENV) --method $(METHOD) --seeds $(SEEDS) --devices $(DEVICES) $(ARGS)
+
+table: $(STAMP)
+	$(RUN) table $(ARGS)
+
+imitation: $(STAMP)
+	$(RUN) imitation --env $(ENV) --num-demos $(N_DEMOS) --seeds $(SEEDS) $(ARGS)
+
+online: $(STAMP)
+	$(RUN) online --env $(ENV) --reward $(REWARD) --seeds $(SEEDS) $(ARGS)
+
+bench: $(STAMP)
+	$(RUN) bench $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache runs

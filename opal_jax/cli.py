@@ -1,0 +1,46 @@
+"""`python -m opal_jax <command> [args]`: a thin dispatcher. Each command lives in the module
+that owns its concern and exposes `main(argv) -> int`; imports are lazy so `--help` is fast and
+commands that need no MuJoCo never import it."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    # command: (module, help)
+    "data info": ("opal_jax.data.info", "summarise a dataset file (D4RL HDF5, Minari, OGBench/plain npz)"),
+    "data generate": ("opal_jax.envs.datagen", "collect a D4RL-style diverse dataset in MJX"),
+    "expert": ("opal_jax.envs.expert", "train the ant goal-reaching controller (GPU)"),
+    "pretrain": ("opal_jax.train.pretrain", "learn OPAL primitives (encoder, primitive policy, prior)"),
+    "offline": ("experiments.offline", "offline RL: cql_opal | cql | iql | bc | cql_opal_c1"),
+    "table": ("experiments.table", "collect results/*/*.json into the paper's table"),
+    "imitation": ("experiments.imitation", "few-shot imitation: BC+OPAL vs BC"),
+    "online": ("experiments.online", "online RL on primitives: SAC+OPAL vs SAC"),
+    "demo": ("experiments.demo", "the full CPU pipeline on the built-in default"),
+    "bench": ("benchmarks.run", "speed benchmarks (docs/BENCHMARKS.md)"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: python -m opal_jax <command> [args]", "", "commands:"]
+    lines += [f"  {name:<14} {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    for n_words in (2, 1):
+        name = " ".join(argv[:n_words])
+        if name in COMMANDS:
+            module = importlib.import_module(COMMANDS[name][0])
+            return int(module.main(argv[n_words:]) or 0)
+    print(f"unknown command: {' '.join(argv[:2])}\n\n{_usage()}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
