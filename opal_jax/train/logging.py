@@ -1,0 +1,72 @@
+"""Metric logs of a run: CSV files (one for training metrics, one for evaluations) and,
+optionally, TensorBoard event files. Resuming truncates rows past the restored step so the
+log of a resumed run reads like the log of a run that never stopped."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+
+class MetricsLogger:
+    def __init__(self, run_dir: str, name: str, *, tensorboard: bool = False, truncate_after: int = 0):
+        os.makedirs(run_dir, exist_ok=True)
+        self.paths = {"train": os.path.join(run_dir, f"{name}.csv"),
+                      "eval": os.path.join(run_dir, f"{name}_eval.csv")}
+        for path in self.paths.values():
+            _truncate(path, truncate_after)
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(os.path.join(run_dir, "tb"), purge_step=truncate_after or None)
+
+    def write(self, rows: list[dict]) -> None:
+        for kind in ("train", "eval"):
+            part = [r for r in rows if any(k.startswith("eval/") for k in r) == (kind == "eval")]
+            if part:
+                _append(self.paths[kind], part)
+        if self._tb is not None:
+            for r in rows:
+                for k, v in r.items():
+                    if k not in ("step", "run"):
+                        self._tb.add_scalar(f"run{r['run']}/{k}", v, r["step"])
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _append(path: str, rows: list[dict]) -> None:
+    exists = os.path.exists(path) and os.path.getsize(path) > 0
+    if exists:
+        with open(path, newline="") as f:
+            fields = next(csv.reader(f), [])
+    else:
+        fields = list(rows[0].keys())
+    for r in rows:
+        fields += [k for k in r if k not in fields]
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        if not exists:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def _truncate(path: str, after_step: int) -> None:
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+        fields = rows[0].keys() if rows else []
+    keep = [r for r in rows if float(r["step"]) <= after_step]
+    with open(path, "w", newline="") as f:
+        if keep:
+            w = csv.DictWriter(f, fieldnames=list(fields))
+            w.writeheader()
+            w.writerows(keep)
+
+
+def read_csv(path: str) -> list[dict]:
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]

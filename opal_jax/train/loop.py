@@ -1,0 +1,286 @@
+"""The one trainer every phase runs through (OPAL pretraining, latent CQL, BC, IQL, ...).
+
+A learner is two pure functions (docs/DESIGN.md):
+
+    init_fn(key)                      -> state        (or init_fn(key, hparams) for sweeps)
+    step_fn(state, data, key)         -> (state, metrics)   one update, samples its own batch
+
+`train` vmaps both over runs (seeds, and optionally rows of a hyperparameter pytree), jits a
+`lax.scan` over `log_every` updates once (`donate_argnums` on the state), and drives it from a
+Python loop that owns everything with side effects: the progress bar, CSV/TensorBoard logs,
+evaluation callbacks and orbax checkpoints. Step keys are `fold_in(run_key, step)`, so a run that
+is killed and resumed from its last checkpoint ends with exactly the parameters of a run that
+never stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from opal_jax.errors import CheckpointError, ConfigError
+from opal_jax.train.logging import MetricsLogger
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static settings of a training run (all hashable; nothing here is traced)."""
+
+    num_steps: int
+    """Total number of updates per run."""
+    log_every: int = 100
+    """Updates per jitted `lax.scan` chunk; metrics are averaged over a chunk and logged."""
+    checkpoint_every: int = 0
+    """Save a checkpoint every this many updates (rounded up to whole chunks); 0 = only at the end."""
+    eval_every: int = 0
+    """Call `eval_fn` every this many updates (rounded up to whole chunks); 0 = only at the end."""
+    keep_checkpoints: int = 2
+    """How many checkpoints to keep on disk."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+    tensorboard: bool = False
+    """Also write TensorBoard event files (tensorboardX) next to the CSV log."""
+    desc: str = "train"
+    """Label of the progress bar and the log files."""
+
+    def __post_init__(self):
+        if self.num_steps < 0:
+            raise ConfigError(f"num_steps must be >= 0, got {self.num_steps}")
+        if self.log_every < 1:
+            raise ConfigError(f"log_every must be >= 1, got {self.log_every}")
+
+
+@dataclasses.dataclass
+class TrainResult:
+    state: Any
+    """Final state of every run, stacked on axis 0 (one row per seed / hyperparameter row)."""
+    history: list[dict]
+    """One row per logged chunk: {'step', 'run', metric: value}, plus eval rows {'step','run','eval/...'}."""
+    steps_per_second: float
+    """Updates per second per run, over the chunks this call ran (compile time excluded)."""
+    resumed_from: int
+    """Step the run resumed from (0 for a fresh run)."""
+
+
+def run_keys(seeds: Sequence[int]) -> jax.Array:
+    """One PRNG key per run; seed i's key does not depend on which other seeds run beside it."""
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(list(seeds), dtype=jnp.uint32))
+
+
+def _ceil_to(n: int, k: int) -> int:
+    return -(-n // k) * k
+
+
+def make_chunk_fn(step_fn: Callable, log_every: int) -> Callable:
+    """jit(chunk)(state, data, keys, start_step) -> (state, mean metrics per run).
+
+    `start_step` is traced, so every chunk reuses one compilation."""
+
+    def one_run_step(state, data, key, step):
+        return step_fn(state, data, jax.random.fold_in(key, step))
+
+    vstep = jax.vmap(one_run_step, in_axes=(0, None, 0, None))
+
+    def chunk(state, data, keys, start_step):
+        def body(carry, i):
+            new_state, metrics = vstep(carry, data, keys, start_step + i)
+            return new_state, metrics
+
+        state, metrics = jax.lax.scan(body, state, jnp.arange(log_every))
+        return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    return jax.jit(chunk, donate_argnums=(0,))
+
+
+def init_runs(init_fn: Callable, seeds: Sequence[int], hparams: Any = None) -> Any:
+    """Initial states for every run, stacked on axis 0 (one jit, vmapped)."""
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(run_keys(seeds))
+    if hparams is None:
+        return jax.jit(jax.vmap(init_fn))(keys)
+    n = jax.tree.leaves(hparams)[0].shape[0]
+    if n != len(seeds):
+        raise ConfigError(f"hparams has {n} rows but {len(seeds)} seeds were given: one seed per row")
+    return jax.jit(jax.vmap(init_fn))(keys, hparams)
+
+
+class Checkpointer:
+    """Orbax checkpoints of the whole stacked state under `run_dir/checkpoints/<step>`.
+
+    Orbax writes each step to a temporary directory and renames it when complete, so a run
+    killed mid-save (kill -9 included) still finds its previous checkpoint intact."""
+
+    def __init__(self, directory: str, keep: int = 2):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = os.path.abspath(directory)
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+        )
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state: Any) -> None:
+        self.manager.save(step, args=self._ocp.args.StandardSave(state))
+        self.manager.wait_until_finished()
+
+    def restore(self, step: int, like: Any) -> Any:
+        abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, like)
+        try:
+            return self.manager.restore(step, args=self._ocp.args.StandardRestore(abstract))
+        except Exception as e:  # orbax raises several types for structure mismatches
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} does not match this run's state "
+                f"(different config, seeds or learner?): {e}"
+            ) from e
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+def _run_meta_path(run_dir: str) -> str:
+    return os.path.join(run_dir, "run.json")
+
+
+def _check_run_meta(run_dir: str, meta: dict) -> None:
+    """Refuse to resume a run directory that was made with other seeds or step counts."""
+    path = _run_meta_path(run_dir)
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        for k in ("seeds", "log_every"):
+            if k in old and old[k] != meta[k]:
+                raise CheckpointError(
+                    f"{run_dir} was started with {k}={old[k]}, this run asks for {k}={meta[k]}; "
+                    "use a new --run-dir or the original settings"
+                )
+    os.makedirs(run_dir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(meta, f, indent=1)
+
+
+def train(
+    init_fn: Callable,
+    step_fn: Callable,
+    data: Any,
+    cfg: TrainConfig,
+    seeds: Sequence[int] = (0,),
+    *,
+    hparams: Any = None,
+    run_dir: str | None = None,
+    eval_fn: Callable[[Any, int], dict] | None = None,
+    state: Any = None,
+) -> TrainResult:
+    """Train `len(seeds)` runs in one vmapped jit. See the module docstring.
+
+    eval_fn(state, step) -> {name: array of shape (runs,)} is called from Python between
+    chunks (it may jit and vmap internally, e.g. an MJX evaluation of every run's policy).
+    `state` (stacked) replaces `init_fn` when given, e.g. to continue from a pretrained state.
+    With `run_dir`, checkpoints and logs go there and the run resumes from its latest checkpoint.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ConfigError("at least one seed is required")
+    if len(set(seeds)) != len(seeds) and hparams is None:
+        raise ConfigError(f"seeds repeat: {seeds}")
+    n_runs = len(seeds)
+    if state is None:
+        state = init_runs(init_fn, seeds, hparams)
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(run_keys(seeds))
+
+    ckpt = logger = None
+    start = 0
+    if run_dir is not None:
+        _check_run_meta(run_dir, {"seeds": seeds, "log_every": cfg.log_every, "num_steps": cfg.num_steps})
+        ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), keep=cfg.keep_checkpoints)
+        latest = ckpt.latest_step()
+        if latest is not None:
+            state = ckpt.restore(latest, state)
+            start = int(latest)
+        logger = MetricsLogger(run_dir, cfg.desc, tensorboard=cfg.tensorboard, truncate_after=start)
+
+    chunk = make_chunk_fn(step_fn, cfg.log_every)
+    total = _ceil_to(cfg.num_steps, cfg.log_every)
+    ckpt_every = _ceil_to(cfg.checkpoint_every, cfg.log_every) if cfg.checkpoint_every else 0
+    eval_every = _ceil_to(cfg.eval_every, cfg.log_every) if cfg.eval_every else 0
+
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, initial=start, desc=cfg.desc, unit="upd", dynamic_ncols=True)
+
+    history: list[dict] = []
+    run_time, run_steps = 0.0, 0
+    step = start
+
+    def record(rows: list[dict]) -> None:
+        history.extend(rows)
+        if logger is not None:
+            logger.write(rows)
+
+    def do_eval(at: int) -> None:
+        if eval_fn is None:
+            return
+        out = {k: np.asarray(v) for k, v in eval_fn(state, at).items()}
+        record([{"step": at, "run": r, **{f"eval/{k}": float(v[r]) for k, v in out.items()}}
+                for r in range(n_runs)])
+        if bar is not None:
+            bar.write(f"[{cfg.desc}] step {at}: " + ", ".join(f"{k}={v.mean():.3f}" for k, v in out.items()))
+
+    try:
+        while step < total:
+            t0 = time.perf_counter()
+            state, metrics = chunk(state, data, keys, jnp.asarray(step, jnp.int32))
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            if step > start:  # the first chunk of a call includes compilation
+                run_time, run_steps = run_time + dt, run_steps + cfg.log_every
+            step += cfg.log_every
+            record([{"step": step, "run": r, **{k: float(np.asarray(v)[r]) for k, v in metrics.items()}}
+                    for r in range(n_runs)])
+            for k, v in metrics.items():
+                if not np.all(np.isfinite(np.asarray(v))):
+                    raise FloatingPointError(
+                        f"[{cfg.desc}] metric '{k}' is not finite at step {step}: {np.asarray(v)}; "
+                        "lower the learning rate or check the data for outliers"
+                    )
+            if bar is not None:
+                bar.update(cfg.log_every)
+                post = {k: f"{float(np.mean(v)):.4g}" for k, v in list(metrics.items())[:4]}
+                if run_steps:
+                    post["upd/s"] = f"{run_steps / run_time:.0f}"
+                bar.set_postfix(post)
+            if eval_every and step % eval_every == 0 and step < total:
+                do_eval(step)
+            if ckpt is not None and ckpt_every and step % ckpt_every == 0 and step < total:
+                ckpt.save(step, state)
+        if start < total or eval_fn is not None:
+            do_eval(step)
+        if ckpt is not None and (ckpt.latest_step() or 0) < step:
+            ckpt.save(step, state)
+    finally:
+        if bar is not None:
+            bar.close()
+        if logger is not None:
+            logger.close()
+        if ckpt is not None:
+            ckpt.close()
+
+    return TrainResult(state=state, history=history,
+                       steps_per_second=(run_steps / run_time) if run_time else float("nan"),
+                       resumed_from=start)
+
+
+def unstack(state: Any, i: int) -> Any:
+    """Run i's state out of a stacked state."""
+    return jax.tree.map(lambda x: x[i], state)

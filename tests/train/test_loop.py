@@ -1,0 +1,133 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from opal_jax.errors import CheckpointError, ConfigError
+from opal_jax.train.logging import read_csv
+from opal_jax.train.loop import TrainConfig, train, unstack
+from tests.train import toy_learner as toy
+
+CFG = TrainConfig(num_steps=200, log_every=50, progress=False)
+
+
+def test_learns_known_answer():
+    data, w_true = toy.make_data()
+    res = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0])
+    np.testing.assert_allclose(res.state.w[0], w_true, atol=0.05)
+    losses = [r["loss"] for r in res.history]
+    assert losses[-1] < losses[0] / 10
+
+
+def test_seed_in_sweep_equals_solo_run():
+    data, _ = toy.make_data()
+    sweep = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1, 2, 3])
+    solo = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[2])
+    np.testing.assert_allclose(sweep.state.w[2], solo.state.w[0], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(sweep.state.w[0], sweep.state.w[1])  # seeds really differ
+
+
+def test_hparam_rows_are_vmapped():
+    data, _ = toy.make_data()
+    hp = {"lr": jnp.asarray([0.0, 0.05])}
+    res = train(toy.init_with_hparams, toy.step_fn, data, CFG, seeds=[0, 1], hparams=hp)
+    init_w1 = toy.init_fn(jax.random.fold_in(jax.random.PRNGKey(0), 0)).w
+    np.testing.assert_allclose(res.state.w[0], init_w1, atol=1e-7)  # lr 0 leaves w unchanged
+    last = {r["run"]: r["loss"] for r in res.history}
+    assert last[0] > 10 * last[1]  # the lr-0 run did not learn, the lr-0.05 run did
+    with pytest.raises(ConfigError):
+        train(toy.init_with_hparams, toy.step_fn, data, CFG, seeds=[0, 1, 2], hparams=hp)
+
+
+def test_compiles_once():
+    data, _ = toy.make_data()
+    toy.TRACES["step"] = 0
+    train(toy.init_fn, toy.step_fn, data, TrainConfig(num_steps=500, log_every=50, progress=False), seeds=[0, 1])
+    assert toy.TRACES["step"] == 1
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    data, _ = toy.make_data()
+    full = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1])
+    run_dir = str(tmp_path / "run")
+    first = train(toy.init_fn, toy.step_fn, data,
+                  TrainConfig(num_steps=100, log_every=50, progress=False), seeds=[0, 1], run_dir=run_dir)
+    assert first.resumed_from == 0
+    second = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1], run_dir=run_dir)
+    assert second.resumed_from == 100
+    np.testing.assert_array_equal(np.asarray(second.state.w), np.asarray(full.state.w))
+    rows = read_csv(os.path.join(run_dir, "train.csv"))
+    assert [r["step"] for r in rows if r["run"] == 0] == [50, 100, 150, 200]
+    with pytest.raises(CheckpointError):
+        train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 5], run_dir=run_dir)
+
+
+def test_eval_fn_and_nan_detection():
+    data, _ = toy.make_data()
+    calls = []
+
+    def eval_fn(state, step):
+        calls.append(step)
+        return {"w0": state.w[:, 0]}
+
+    res = train(toy.init_fn, toy.step_fn, data,
+                TrainConfig(num_steps=200, log_every=50, eval_every=100, progress=False),
+                seeds=[0, 1], eval_fn=eval_fn)
+    assert calls == [100, 200]
+    assert sum("eval/w0" in r for r in res.history) == 4
+    bad = {"x": data["x"], "y": data["y"].at[0].set(jnp.nan)}
+    with pytest.raises(FloatingPointError, match="loss"):
+        train(toy.init_fn, toy.step_fn, bad, TrainConfig(num_steps=10_000, log_every=500, progress=False))
+
+
+def test_unstack():
+    data, _ = toy.make_data()
+    res = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1])
+    assert unstack(res.state, 1).w.shape == (3,)
+
+
+KILL_SCRIPT = """
+import sys, time
+import jax
+from opal_jax.train.loop import TrainConfig, train
+from tests.train import toy_learner as toy
+data, _ = toy.make_data()
+slow = sys.argv[2] == "slow"
+def step_fn(state, data, key):
+    if slow:  # make each chunk take a while so the parent can kill mid-run
+        jax.debug.callback(lambda: time.sleep(0.002))
+    return toy.step_fn(state, data, key)
+res = train(toy.init_fn, step_fn, data, TrainConfig(num_steps=2000, log_every=50, checkpoint_every=100,
+            progress=False), seeds=[0, 1], run_dir=sys.argv[1])
+import numpy as np
+np.save(sys.argv[1] + "/final.npy", np.asarray(res.state.w))
+"""
+
+
+@pytest.mark.timeout(300)
+def test_kill_minus_9_then_resume(tmp_path):
+    run_dir = str(tmp_path / "killed")
+    script = tmp_path / "run.py"
+    script.write_text(KILL_SCRIPT)
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.Popen([sys.executable, str(script), run_dir, "slow"], env=env)
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    deadline = time.time() + 200
+    while time.time() < deadline:
+        done = [d for d in os.listdir(ckpt_dir) if d.isdigit()] if os.path.isdir(ckpt_dir) else []
+        if len(done) >= 1 and int(max(done, key=int)) >= 200:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not os.path.exists(run_dir + "/final.npy"), "the run finished before it could be killed"
+    subprocess.run([sys.executable, str(script), run_dir, "fast"], env=env, check=True)
+    ref_dir = str(tmp_path / "ref")
+    subprocess.run([sys.executable, str(script), ref_dir, "fast"], env=env, check=True)
+    np.testing.assert_array_equal(np.load(run_dir + "/final.npy"), np.load(ref_dir + "/final.npy"))
