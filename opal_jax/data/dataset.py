@@ -341,15 +341,15 @@ class Dataset:
                 if bad is not None:
                     raise DatasetError(f"NaN or inf (value {arr[bad].tolist()})", source=src,
                                        field=field, index=bad)
-        for name, bound, outside in (("action_low", self.action_low, lambda a, b: a < b - _BOUND_TOL),
-                                     ("action_high", self.action_high, lambda a, b: a > b + _BOUND_TOL)):
-            if bound is None:
-                continue
-            rows = np.flatnonzero(outside(self.actions, bound).any(axis=1))
+        if self.action_low is not None or self.action_high is not None:
+            low = -np.inf if self.action_low is None else self.action_low
+            high = np.inf if self.action_high is None else self.action_high
+            outside = ((self.actions < low - _BOUND_TOL) | (self.actions > high + _BOUND_TOL)).any(axis=1)
+            rows = np.flatnonzero(outside)
             if rows.size:
                 i = int(rows[0])
                 raise DatasetError(f"action {self.actions[i].tolist()} outside the declared bounds "
-                                   f"[{self.action_low}, {self.action_high}] ({name}); "
+                                   f"low={np.asarray(low).tolist()} high={np.asarray(high).tolist()}; "
                                    f"{rows.size} rows affected", source=src, field="actions", index=i)
         return self
 
