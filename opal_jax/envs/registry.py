@@ -1,0 +1,82 @@
+"""Names -> environments, controllers and data-collection protocols.
+
+Env names are `<robot>-<maze>`: robot `pointmaze` | `antmaze`, maze `umaze` | `medium` | `large`.
+Dataset names add the collection protocol, D4RL style: `antmaze-medium-diverse`. `make_env`
+accepts either (the protocol suffix is ignored) and builds the D4RL evaluation task by default:
+start at the reset cell, goal = evaluation cell + U[0, 1)^2, sparse reward, episode ends on
+success. The horizon (700 umaze, 1000 medium/large) is `env.horizon`; wrap with
+`EpisodeWrapper(env, env.horizon)` for training.
+
+AntMaze lives in `opal_jax.envs.antmaze` (class `AntMaze(maze, *, reward_type,
+terminate_on_success, start)`, a `MazeEnv`) and is imported only when asked for, so PointMaze
+users never build the ant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+
+from opal_jax.envs import maps
+from opal_jax.errors import ConfigError
+
+ROBOTS = ("pointmaze", "antmaze")
+PROTOCOLS = ("diverse",)
+_ENV_CLASSES = {"pointmaze": ("opal_jax.envs.pointmaze", "PointMaze"),
+                "antmaze": ("opal_jax.envs.antmaze", "AntMaze")}
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+    robot: str
+    maze: str
+    protocol: str | None = None  # dataset collection protocol, e.g. 'diverse'
+
+    @property
+    def env_name(self) -> str:
+        return f"{self.robot}-{self.maze}"
+
+    @property
+    def dataset_name(self) -> str:
+        return f"{self.env_name}-{self.protocol or 'diverse'}"
+
+    @property
+    def horizon(self) -> int:
+        return maps.HORIZON[self.maze]
+
+
+def parse_name(name: str) -> EnvSpec:
+    """'antmaze-medium-diverse' -> EnvSpec('antmaze', 'medium', 'diverse')."""
+    parts = str(name).lower().split("-")
+    if len(parts) not in (2, 3) or parts[0] not in ROBOTS or parts[1] not in maps.LAYOUTS \
+            or (len(parts) == 3 and parts[2] not in PROTOCOLS):
+        raise ConfigError(
+            f"unknown environment or dataset name {name!r}; expected <robot>-<maze>[-<protocol>] with "
+            f"robot in {ROBOTS}, maze in {tuple(maps.LAYOUTS)}, protocol in {PROTOCOLS} "
+            f"(e.g. 'pointmaze-umaze', 'antmaze-medium-diverse')")
+    return EnvSpec(parts[0], parts[1], parts[2] if len(parts) == 3 else None)
+
+
+def env_names() -> list[str]:
+    return [f"{r}-{m}" for r in ROBOTS for m in maps.LAYOUTS]
+
+
+def make_env(name: str, **kwargs):
+    """Build an env by name. kwargs go to the env class: `reward_type='sparse'|'dense'`,
+    `terminate_on_success=True`, `start='reset'|'random'` (+ robot-specific ones)."""
+    spec = parse_name(name)
+    module, cls = _ENV_CLASSES[spec.robot]
+    return getattr(importlib.import_module(module), cls)(spec.maze, **kwargs)
+
+
+def make_controller(name: str):
+    """(controller, params) that follows waypoints in this env: PD for the ball, the trained
+    expert for the ant (`opal_jax.envs.expert.load_controller(maze)`, weights from the
+    committed file)."""
+    spec = parse_name(name)
+    if spec.robot == "pointmaze":
+        from opal_jax.envs.controllers import PointPD
+
+        return PointPD(), None
+    expert = importlib.import_module("opal_jax.envs.expert")
+    return expert.load_controller(spec.maze)
