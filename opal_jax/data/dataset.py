@@ -61,7 +61,7 @@ def _first_nonfinite_row(arr: np.ndarray) -> int | None:
     return int(idx[0]) if idx.size else None
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@dataclasses.dataclass(frozen=True, eq=False, repr=False)
 class Dataset:
     """Offline dataset on the host. Build it with `from_arrays` / `from_episodes` (which convert
     dtypes and validate) or `opal_jax.data.load_dataset(path)`."""
@@ -217,6 +217,16 @@ class Dataset:
             action_low=action_low, action_high=action_high, source=source, validate=validate)
 
     # ---------------------------------------------------------------- episode structure
+    def __repr__(self) -> str:
+        extras = [f"infos={sorted(self.infos)}"] if self.infos else []
+        if self.next_observations is not None:
+            extras.append("next_observations")
+        if self.action_low is not None or self.action_high is not None:
+            extras.append("action bounds")
+        return (f"Dataset({self.source!r}: {len(self)} transitions, {self.num_episodes} episodes, "
+                f"obs {self.obs_dim}, action {self.action_dim}"
+                + "".join(f", {e}" for e in extras) + ")")
+
     def __len__(self) -> int:
         return int(self.observations.shape[0])
 

@@ -36,7 +36,10 @@ def write_d4rl(dataset: Dataset, path: str | os.PathLike, metadata: Mapping[str,
     os.makedirs(parent, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".hdf5", dir=parent)
     os.close(fd)
-    kw = {"compression": compression} if compression else {}
+    # gzip as D4RL's files; level 1: float data barely compresses further at higher levels, which
+    # only cost write time (1e6 antmaze rows: minutes at the default level on a small CPU)
+    kw = {"compression": compression, "compression_opts": 1} if compression == "gzip" else (
+        {"compression": compression} if compression else {})
     try:
         with h5py.File(tmp, "w") as f:
             f.create_dataset("observations", data=dataset.observations.astype(np.float32), **kw)
