@@ -1,0 +1,227 @@
+"""Relabelling a reward-labelled dataset for offline RL with primitives (paper Sec. 3.2).
+
+* `relabel_high_level` -> `D_hi`: one transition per window tau = (s_t .. s_{t+c-1}):
+  `(s_0, z, sum_{k<L} gamma^k r_k, s_c, done)`, z from the OPAL encoder (its mean, or a sample),
+  L = c, or fewer when the episode hits a terminal inside the window: then the steps after the
+  terminal are masked (no reward, no encoder input) and `done = 1`.
+* `relabel_low_level` -> `D_lo`: `(tau, z)` pairs for fine-tuning the primitive policy with
+  latent-conditioned BC.
+* `flat_transitions` -> the usual (s, a, r, s', done) of flat offline RL: the same code at c = 1
+  with the dataset's action in place of z.
+
+All three share one set of windows (`high_level_starts`): every window inside an episode whose
+successor state s_c is known, plus every window that runs into a terminal. Windows ending at a
+time-out with no stored next observation are dropped (their s_c is unknown; D4RL's
+`qlearning_dataset` drops the same transitions), so nothing bootstraps from an invented state.
+
+`Transitions` also stores `discount_sum = sum_{k<L} gamma^k`, so a learner can apply per-step
+reward shaping r' = scale * r + shift exactly to a c-step reward: scale * R + shift * discount_sum.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from opal_jax.data.dataset import Dataset
+from opal_jax.data.windows import window_starts
+from opal_jax.errors import ConfigError, DatasetError
+
+
+@struct.dataclass
+class Transitions:
+    """M one-step (or one-high-level-step) transitions; numpy on host or jnp on device."""
+
+    observations: Any  # (M, ds) s_0
+    actions: Any  # (M, da) the action, or the latent z for D_hi
+    rewards: Any  # (M,) sum_{k<L} gamma^k r_k (raw, unshaped)
+    next_observations: Any  # (M, ds) s_c (unused where done)
+    dones: Any  # (M,) float32, 1 when a terminal lies inside the window
+    discount_sum: Any  # (M,) sum_{k<L} gamma^k (1 for flat transitions)
+
+    @property
+    def size(self) -> int:
+        return int(self.observations.shape[0])
+
+
+@struct.dataclass
+class LatentWindows:
+    """D_lo without copying windows: flat arrays plus, per window, its row indices and z."""
+
+    observations: Any  # (N, ds) flat dataset
+    actions: Any  # (N, da)
+    index: Any  # (M, c) int32 rows of each window (padding repeats the last real row)
+    mask: Any  # (M, c) float32, 1 for real steps
+    z: Any  # (M, dz)
+
+    @property
+    def size(self) -> int:
+        return int(self.index.shape[0])
+
+
+def to_device(tree):
+    return jax.tree.map(jnp.asarray, tree)
+
+
+def sample_transitions(data: Transitions, key: jax.Array, batch_size: int) -> Transitions:
+    """`batch_size` transitions uniformly with replacement (pure, jittable)."""
+    idx = jax.random.randint(key, (batch_size,), 0, data.observations.shape[0])
+    return jax.tree.map(lambda x: x[idx], data)
+
+
+def sample_latent_windows(data: LatentWindows, key: jax.Array, batch_size: int):
+    """(observations (B,c,ds), actions (B,c,da), mask (B,c), z (B,dz)) drawn uniformly."""
+    pick = jax.random.randint(key, (batch_size,), 0, data.index.shape[0])
+    idx = data.index[pick]
+    return data.observations[idx], data.actions[idx], data.mask[pick], data.z[pick]
+
+
+# ----------------------------------------------------------------------------- windows
+
+@struct.dataclass
+class _WindowIndex:
+    starts: np.ndarray  # (M,)
+    index: np.ndarray  # (M, c) rows, clipped to the episode's last row
+    mask: np.ndarray  # (M, c) float32
+    next_obs: np.ndarray  # (M, ds)
+    dones: np.ndarray  # (M,) float32
+
+
+def high_level_starts(dataset: Dataset, c: int) -> np.ndarray:
+    """Window starts used for D_hi / D_lo (see the module docstring)."""
+    starts = window_starts(dataset, c, allow_terminal_tail=True)
+    end = dataset.row_episode_end[starts]
+    ends_in_terminal = dataset.terminals[end - 1]
+    successor_known = (starts + c < end) | ends_in_terminal | (dataset.next_observations is not None)
+    starts = starts[successor_known]
+    if starts.size == 0:
+        raise DatasetError(f"no window of length c={c} has a known successor state s_c (every "
+                           "episode ends in a time-out right after its only windows and the file "
+                           "has no next_observations)", source=dataset.source, field="next_observations")
+    return starts
+
+
+def _window_index(dataset: Dataset, c: int) -> _WindowIndex:
+    starts = high_level_starts(dataset, c)
+    end = dataset.row_episode_end[starts]
+    rows = starts[:, None] + np.arange(c)[None, :]
+    real = rows < end[:, None]
+    index = np.minimum(rows, end[:, None] - 1)
+    last = index[:, -1]  # last real row of each window
+    dones = dataset.terminals[end - 1] & (starts + c >= end)  # the window reaches a terminal
+    inside = starts + c < end
+    if dataset.next_observations is not None:
+        succ = dataset.next_observations[last]
+    else:
+        succ = dataset.observations[last]  # only reached where done (dropped windows otherwise)
+    next_obs = np.where(inside[:, None], dataset.observations[np.minimum(starts + c, len(dataset) - 1)], succ)
+    return _WindowIndex(starts=starts, index=index.astype(np.int32), mask=real.astype(np.float32),
+                        next_obs=next_obs.astype(np.float32), dones=dones.astype(np.float32))
+
+
+def _discounted(dataset: Dataset, w: _WindowIndex, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    c = w.index.shape[1]
+    powers = (gamma ** np.arange(c, dtype=np.float64))[None, :] * w.mask
+    rewards = np.sum(dataset.rewards[w.index] * powers, axis=1)
+    return rewards.astype(np.float32), np.sum(powers, axis=1).astype(np.float32)
+
+
+def _check(dataset: Dataset, c: int, gamma: float):
+    if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 1:
+        raise ConfigError(f"c must be a positive int, got {c!r}")
+    if not 0.0 < gamma <= 1.0:
+        raise ConfigError(f"gamma must be in (0, 1], got {gamma}")
+
+
+def flat_transitions(dataset: Dataset) -> Transitions:
+    """(s, a, r, s', done) for flat offline RL (c = 1; time-out rows without s' dropped)."""
+    w = _window_index(dataset, 1)
+    rows = w.index[:, 0]
+    return Transitions(observations=dataset.observations[rows], actions=dataset.actions[rows],
+                       rewards=dataset.rewards[rows].astype(np.float32), next_observations=w.next_obs,
+                       dones=w.dones, discount_sum=np.ones(rows.shape, np.float32))
+
+
+# ----------------------------------------------------------------------------- encoding
+
+EncodeFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+def _encode_fn(primitives: Any) -> EncodeFn:
+    """(obs (B,c,ds), act (B,c,da), mask (B,c)) -> (mu, log_std) from a Primitives object, an
+    (params, OPALConfig) pair, or a plain function."""
+    if callable(primitives) and not hasattr(primitives, "encode"):
+        return primitives
+    if isinstance(primitives, tuple) and len(primitives) == 2:
+        from opal_jax.agents import opal
+
+        params, cfg = primitives
+        return lambda o, a, m: opal.encode(params, cfg, o, a, m)
+    if hasattr(primitives, "encode"):
+        return lambda o, a, m: primitives.encode(o, a, m)
+    raise ConfigError(f"cannot encode windows with {type(primitives).__name__}: pass Primitives, "
+                      "(params, OPALConfig) or fn(obs, act, mask) -> (mu, log_std)")
+
+
+def encode_windows(primitives: Any, dataset: Dataset, index: np.ndarray, mask: np.ndarray,
+                   z_mode: str = "mean", key: jax.Array | None = None, chunk: int = 8192) -> np.ndarray:
+    """z for every window (rows `index` (M, c)), batched: one jitted encoder call per chunk of
+    `chunk` windows (the last chunk padded, so it compiles once)."""
+    if z_mode not in ("mean", "sample"):
+        raise ConfigError(f"z_mode must be 'mean' or 'sample', got {z_mode!r}")
+    if z_mode == "sample" and key is None:
+        raise ConfigError("z_mode='sample' needs a PRNG key")
+    encode = _encode_fn(primitives)
+    obs, act = jnp.asarray(dataset.observations), jnp.asarray(dataset.actions)
+    key = jax.random.PRNGKey(0) if key is None else key
+
+    @jax.jit
+    def run(idx, m, k):
+        mu, log_std = encode(obs[idx], act[idx], m)
+        if z_mode == "sample":
+            return mu + jnp.exp(log_std) * jax.random.normal(k, mu.shape, mu.dtype)
+        return mu
+
+    M = index.shape[0]
+    chunk = max(1, min(chunk, M))
+    out = []
+    for i, lo in enumerate(range(0, M, chunk)):
+        idx, m = index[lo:lo + chunk], mask[lo:lo + chunk]
+        n = idx.shape[0]
+        if n < chunk:  # pad so every call has the same shape
+            idx = np.concatenate([idx, np.repeat(idx[-1:], chunk - n, 0)])
+            m = np.concatenate([m, np.repeat(m[-1:], chunk - n, 0)])
+        out.append(np.asarray(run(jnp.asarray(idx), jnp.asarray(m), jax.random.fold_in(key, i)))[:n])
+    return np.concatenate(out).astype(np.float32)
+
+
+def relabel(primitives: Any, dataset: Dataset, c: int, gamma: float, z_mode: str = "mean",
+            key: jax.Array | None = None, chunk: int = 8192) -> tuple[Transitions, LatentWindows]:
+    """Both datasets from one encoder pass: (D_hi, D_lo) with the same z for each window."""
+    _check(dataset, c, gamma)
+    w = _window_index(dataset, c)
+    z = encode_windows(primitives, dataset, w.index, w.mask, z_mode, key, chunk)
+    rewards, discount_sum = _discounted(dataset, w, gamma)
+    rows = w.index[:, 0]
+    d_hi = Transitions(observations=dataset.observations[rows], actions=z, rewards=rewards,
+                       next_observations=w.next_obs, dones=w.dones, discount_sum=discount_sum)
+    d_lo = LatentWindows(observations=dataset.observations, actions=dataset.actions, index=w.index,
+                         mask=w.mask, z=z)
+    return d_hi, d_lo
+
+
+def relabel_high_level(primitives: Any, dataset: Dataset, c: int, gamma: float, z_mode: str = "mean",
+                       key: jax.Array | None = None, chunk: int = 8192) -> Transitions:
+    """D_hi = (s_0, z, sum_t gamma^t r_t, s_c, done) for every window (module docstring)."""
+    return relabel(primitives, dataset, c, gamma, z_mode, key, chunk)[0]
+
+
+def relabel_low_level(primitives: Any, dataset: Dataset, c: int, z_mode: str = "mean",
+                      key: jax.Array | None = None, chunk: int = 8192) -> LatentWindows:
+    """D_lo = (tau, z) for latent-conditioned BC of the primitive policy."""
+    return relabel(primitives, dataset, c, 0.99, z_mode, key, chunk)[1]
