@@ -41,13 +41,12 @@ def detect_layout(path: str) -> str:
         raise DatasetError("no such file or directory", source=path)
     lower = path.lower()
     if lower.endswith((".hdf5", ".h5", ".hdf")):
-        import h5py
-        with h5py.File(path, "r") as f:
+        with _open_h5(path) as f:
             if any(re.fullmatch(r"episode_\d+", k) for k in f.keys()):
                 return "minari"
         return "d4rl"
     if lower.endswith(".npz"):
-        with np.load(path, allow_pickle=False) as f:
+        with _open_npz(path) as f:
             keys = set(f.files)
         if "rewards" in keys or "timeouts" in keys:
             return "npz"
@@ -144,13 +143,17 @@ def infer_timeouts(arrays: dict[str, Any], *, max_episode_steps: int = DEFAULT_M
 
 
 # ------------------------------------------------------------------------ D4RL HDF5 and npz
-def _read_d4rl(path: str) -> dict[str, Any]:
+def _open_h5(path: str):
     import h5py
     try:
-        f = h5py.File(path, "r")
+        return h5py.File(path, "r")
     except OSError as err:
         raise DatasetError(f"cannot open as HDF5: {err}", source=path) from None
-    with f:
+
+
+def _read_d4rl(path: str) -> dict[str, Any]:
+    import h5py
+    with _open_h5(path) as f:
         for key in D4RL_REQUIRED:
             if key not in f:
                 raise DatasetError(f"missing key (file has: {', '.join(sorted(f.keys()))})",
@@ -162,7 +165,7 @@ def _read_d4rl(path: str) -> dict[str, Any]:
             out[key] = f[key][()] if key in f else None
         n = out["observations"].shape[0] if out["observations"].ndim else 0
         out["infos"] = _read_h5_group(f["infos"], n, path, "infos") if "infos" in f else {}
-        if "metadata" in f:
+        if isinstance(f.get("metadata"), h5py.Group):
             for bound in ("action_low", "action_high"):
                 if bound in f["metadata"]:
                     out[bound] = f["metadata"][bound][()]
@@ -218,9 +221,32 @@ def _read_npz(path: str) -> dict[str, Any]:
 
 def _open_npz(path: str):
     try:
-        return np.load(path, allow_pickle=False)
+        f = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as err:
         raise DatasetError(f"cannot open as .npz: {err}", source=path) from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise DatasetError("is a single .npy array, not an .npz archive of named arrays", source=path)
+    return _CheckedNpz(f, path)
+
+
+class _CheckedNpz:
+    """NpzFile whose item access turns 'object arrays need pickle' into a DatasetError."""
+
+    def __init__(self, f, path: str):
+        self._f, self._path, self.files = f, path, f.files
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        try:
+            return self._f[key]
+        except ValueError as err:  # object arrays: never unpickle data from a file
+            raise DatasetError(f"wrong dtype: cannot read without pickle ({err})", source=self._path,
+                               field=key) from None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._f.close()
 
 
 def _read_ogbench(path: str) -> dict[str, Any]:

@@ -4,8 +4,10 @@ import warnings
 import h5py
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from opal_jax.data import Dataset, detect_layout, load_dataset, window_starts, write_d4rl
+from opal_jax.data import Dataset, detect_layout, infer_timeouts, load_dataset, window_starts, write_d4rl
 from opal_jax.errors import DatasetError
 from tests.data.layouts import (
     episode_arrays,
@@ -246,6 +248,12 @@ def test_unknown_layout(tmp_path):
     bad.write_bytes(b"not an hdf5 file")
     with pytest.raises(DatasetError, match="cannot open as HDF5"):
         load_dataset(str(bad), layout="d4rl")
+    with pytest.raises(DatasetError, match="cannot open as HDF5"):
+        load_dataset(str(bad))
+    bad_npz = tmp_path / "broken.npz"
+    bad_npz.write_bytes(b"PK not a zip")
+    with pytest.raises(DatasetError, match="cannot open as .npz"):
+        load_dataset(str(bad_npz))
 
 
 @pytest.mark.parametrize("case,field,index", [
@@ -295,8 +303,34 @@ def test_bad_npz_and_ogbench(tmp_path, arrays):
     with pytest.raises(DatasetError, match="missing key") as e:
         load_dataset(p)
     assert e.value.field == "terminals"
+    p = str(tmp_path / "objects.npz")
+    np.savez(p, observations=np.array([{"x": 1}] * 20, dtype=object), actions=arrays["actions"],
+             rewards=arrays["rewards"], terminals=arrays["terminals"])
+    before = sha256(p)
+    with pytest.raises(DatasetError, match="wrong dtype") as e:
+        load_dataset(p)
+    assert e.value.field == "observations" and sha256(p) == before
     p = str(tmp_path / "og.npz")
     np.savez(p, observations=np.zeros((5, 3)), actions=np.zeros((4, 2)), terminals=np.zeros(5))
     with pytest.raises(DatasetError, match="does not match") as e:
         load_dataset(p)
     assert e.value.field == "actions"
+
+
+@settings(max_examples=100, deadline=None)
+@given(n=st.integers(1, 120), max_steps=st.integers(1, 30), term_rows=st.sets(st.integers(0, 119)))
+def test_infer_timeouts_equals_a_step_counter_loop(n, max_steps, term_rows):
+    terminals = np.zeros(n, bool)
+    terminals[[r for r in term_rows if r < n]] = True
+    want, step = np.zeros(n, bool), 0
+    for i in range(n):  # the rule written as the loop D4RL uses (counter restarted at 0)
+        if terminals[i]:
+            step = 0
+        elif step == max_steps - 1:
+            want[i], step = True, 0
+        else:
+            step += 1
+    with pytest.warns(UserWarning):
+        got = infer_timeouts({"observations": np.zeros((n, 3)), "terminals": terminals},
+                             max_episode_steps=max_steps)
+    np.testing.assert_array_equal(got, want)
