@@ -53,6 +53,15 @@ def _as_flags(x: Any, field: str, source: str, n: int) -> np.ndarray:
     return arr != 0
 
 
+def _as_bound(bound: Any, field: str, source: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A scalar or per-dimension action bound -> (da,) float32."""
+    try:
+        return np.broadcast_to(np.asarray(bound, np.float32), shape).copy()
+    except ValueError:
+        raise DatasetError(f"shape {np.shape(bound)} does not fit actions of shape (N, {shape[0]})",
+                           source=source, field=field) from None
+
+
 def _first_nonfinite_row(arr: np.ndarray) -> int | None:
     bad = ~np.isfinite(arr)
     if bad.ndim > 1:
@@ -126,10 +135,8 @@ class Dataset:
                                    field=f"infos/{key}",
                                    index=None if arr.ndim == 0 else min(arr.shape[0], n))
             info_arrays[key] = arr
-        low = None if action_low is None else np.broadcast_to(
-            np.asarray(action_low, np.float32), act.shape[1:]).copy()
-        high = None if action_high is None else np.broadcast_to(
-            np.asarray(action_high, np.float32), act.shape[1:]).copy()
+        low, high = (None if b is None else _as_bound(b, name, source, act.shape[1:])
+                     for b, name in ((action_low, "action_low"), (action_high, "action_high")))
         ds = cls(observations=obs.astype(np.float32, copy=False),
                  actions=act.astype(np.float32, copy=False),
                  rewards=rew.astype(np.float32, copy=False), terminals=term, timeouts=tout,
@@ -354,6 +361,13 @@ class Dataset:
         if self.action_low is not None or self.action_high is not None:
             low = -np.inf if self.action_low is None else self.action_low
             high = np.inf if self.action_high is None else self.action_high
+            for name, bound in (("action_low", low), ("action_high", high)):
+                if np.shape(bound) not in ((), self.actions.shape[1:]) or np.isnan(bound).any():
+                    raise DatasetError(f"bounds of shape {np.shape(bound)} (expected "
+                                       f"{self.actions.shape[1:]}, no NaN)", source=src, field=name)
+            if np.any(np.asarray(low) > np.asarray(high)):
+                raise DatasetError(f"action_low {np.asarray(low).tolist()} exceeds action_high "
+                                   f"{np.asarray(high).tolist()}", source=src, field="action_low")
             outside = ((self.actions < low - _BOUND_TOL) | (self.actions > high + _BOUND_TOL)).any(axis=1)
             rows = np.flatnonzero(outside)
             if rows.size:

@@ -279,11 +279,13 @@ def _read_ogbench(path: str) -> dict[str, Any]:
     if not keep.any():
         raise DatasetError("empty dataset: every row is a trajectory's final state", source=path,
                            field="terminals")
-    next_keep = np.concatenate([[False], keep[:-1]])
+    rows = np.flatnonzero(keep)
+    # the successor of a kept row is the next row (the final-state row at a trajectory's end); a
+    # file cut after a kept row has no successor for that last row: it uses itself
+    next_rows = np.minimum(rows + 1, n - 1)
     last_of_traj = np.concatenate([ends[1:], [True]])[keep]
     out: dict[str, Any] = {
-        "observations": obs[keep], "actions": actions[keep],
-        "next_observations": obs[next_keep] if next_keep.sum() == keep.sum() else None,
+        "observations": obs[keep], "actions": actions[keep], "next_observations": obs[next_rows],
         "timeouts": last_of_traj, "terminals": np.zeros(int(keep.sum()), bool),
         "infos": {k: extra[k][keep] for k in ("qpos", "qvel", "button_states") if k in extra},
     }

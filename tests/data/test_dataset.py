@@ -165,6 +165,16 @@ def test_actions_outside_declared_bounds():
     assert ds.action_low.shape == (2,)
 
 
+def test_bad_bounds():
+    a = _arrays()
+    with pytest.raises(DatasetError, match="exceeds") as e:
+        Dataset.from_arrays(**a, action_low=1.0, action_high=-1.0)
+    assert e.value.field == "action_low"
+    with pytest.raises(DatasetError, match="does not fit") as e:  # 3 bounds for 2-d actions
+        Dataset.from_arrays(**a, action_low=[-1, -1, -1])
+    assert e.value.field == "action_low"
+
+
 def test_infos_wrong_length():
     a = _arrays()
     with pytest.raises(DatasetError) as e:

@@ -210,6 +210,16 @@ def test_ogbench_npz_matches_ogbench_regular_loading(tmp_path):
     assert ds.rewards.sum() == 0
 
 
+def test_ogbench_file_cut_mid_trajectory(tmp_path):
+    _, raw = write_ogbench_npz(str(tmp_path / "full.npz"), [4, 5])
+    path = str(tmp_path / "cut.npz")
+    np.savez(path, **{k: v[:-2] for k, v in raw.items()})  # drop trajectory 1's last two rows
+    with pytest.warns(UserWarning):
+        ds = load_dataset(path)
+    np.testing.assert_array_equal(ds.episode_lengths, [4, 4])
+    np.testing.assert_array_equal(ds.next_observations[:, 1], [1, 2, 3, 4, 1, 2, 3, 3])
+
+
 def test_ogbench_masks_mark_real_terminals(tmp_path):
     lengths = [4, 3]
     masks = np.ones(9, np.float32)
