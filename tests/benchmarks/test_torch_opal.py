@@ -23,7 +23,7 @@ def test_torch_loss_and_grads_equal_jax():
     leaves, tree = jax.tree_util.tree_flatten(params)
     keys = jax.random.split(jax.random.key(1), len(leaves))
     # Random everything (the heads start at 1% scale, which would hide a wrong head mapping).
-    params = jax.tree_util.tree_unflatten(tree, [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+    params = jax.tree_util.tree_unflatten(tree, [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves, strict=True)])
     b, c = cfg.batch_size, cfg.c
     obs = jax.random.normal(jax.random.key(2), (b, c, cfg.obs_dim))
     act = jnp.clip(0.8 * jax.random.normal(jax.random.key(3), (b, c, cfg.act_dim)), -1.0, 1.0)
