@@ -344,3 +344,30 @@ def test_infer_timeouts_equals_a_step_counter_loop(n, max_steps, term_rows):
         got = infer_timeouts({"observations": np.zeros((n, 3)), "terminals": terminals},
                              max_episode_steps=max_steps)
     np.testing.assert_array_equal(got, want)
+
+
+def test_minari_real_tool_round_trip(tmp_path, monkeypatch):
+    """With minari installed (not a project dependency): a dataset recorded by minari's own
+    DataCollector loads with the same arrays minari's reader returns."""
+    minari = pytest.importorskip("minari")
+    import gymnasium as gym
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=20), record_infos=True)
+    for ep in range(3):
+        env.reset(seed=ep)
+        done = False
+        while not done:
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            done = term or trunc
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        mds = env.create_dataset(dataset_id="test/pendulum-v0", algorithm_name="random")
+    ds = load_dataset(str(tmp_path / "test" / "pendulum-v0"))
+    eps = list(mds.iterate_episodes())
+    np.testing.assert_allclose(ds.observations, np.concatenate([e.observations[:-1] for e in eps]))
+    np.testing.assert_allclose(ds.next_observations, np.concatenate([e.observations[1:] for e in eps]))
+    np.testing.assert_allclose(ds.actions, np.concatenate([e.actions for e in eps]))
+    np.testing.assert_allclose(ds.rewards, np.concatenate([e.rewards for e in eps]), rtol=1e-6)
+    np.testing.assert_array_equal(ds.timeouts, np.concatenate([e.truncations for e in eps]))
+    np.testing.assert_array_equal(ds.action_low, [-2.0])
