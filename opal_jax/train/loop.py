@@ -11,10 +11,16 @@ Python loop that owns everything with side effects: the progress bar, CSV/Tensor
 evaluation callbacks and orbax checkpoints. Step keys are `fold_in(run_key, step)`, so a run that
 is killed and resumed from its last checkpoint ends with exactly the parameters of a run that
 never stopped.
+
+With `mesh=` (opal_jax/train/sharding.py) the same chunk is jitted with `in_shardings`/
+`out_shardings`: runs spread over the mesh's 'seeds' axis, the dataset replicated, and batches a
+learner passes through `shard_batch` split over its 'data' axis. Without a mesh (the default)
+nothing here changes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -27,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from opal_jax.errors import CheckpointError, ConfigError
+from opal_jax.train import sharding
 from opal_jax.train.logging import MetricsLogger
 
 
@@ -79,15 +86,24 @@ def _ceil_to(n: int, k: int) -> int:
     return -(-n // k) * k
 
 
-def make_chunk_fn(step_fn: Callable, log_every: int) -> Callable:
+def _in_mesh(mesh: Any):
+    """The mesh JAX keeps in context while tracing (what `sharding.shard_batch` reads)."""
+    return contextlib.nullcontext() if mesh is None else jax.set_mesh(mesh)
+
+
+def make_chunk_fn(step_fn: Callable, log_every: int, mesh: Any = None) -> Callable:
     """jit(chunk)(state, data, keys, start_step) -> (state, mean metrics per run).
 
-    `start_step` is traced, so every chunk reuses one compilation."""
+    `start_step` is traced, so every chunk reuses one compilation. With a mesh, state and keys
+    are split over 'seeds', data and metrics replicated; call the result inside
+    `jax.set_mesh(mesh)` so that `shard_batch` in `step_fn` sees the mesh when it is traced."""
 
     def one_run_step(state, data, key, step):
         return step_fn(state, data, jax.random.fold_in(key, step))
 
-    vstep = jax.vmap(one_run_step, in_axes=(0, None, 0, None))
+    # spmd_axis_name: sharding constraints inside step_fn (shard_batch) get the run axis on 'seeds'
+    spmd = sharding.SEEDS if mesh is not None and sharding.SEEDS in mesh.axis_names else None
+    vstep = jax.vmap(one_run_step, in_axes=(0, None, 0, None), spmd_axis_name=spmd)
 
     def chunk(state, data, keys, start_step):
         def body(carry, i):
@@ -97,18 +113,28 @@ def make_chunk_fn(step_fn: Callable, log_every: int) -> Callable:
         state, metrics = jax.lax.scan(body, state, jnp.arange(log_every))
         return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
-    return jax.jit(chunk, donate_argnums=(0,))
+    if mesh is None:
+        return jax.jit(chunk, donate_argnums=(0,))
+    runs, rep = sharding.run_sharding(mesh), sharding.replicated(mesh)
+    return jax.jit(chunk, donate_argnums=(0,), in_shardings=(runs, rep, runs, rep), out_shardings=(runs, rep))
 
 
-def init_runs(init_fn: Callable, seeds: Sequence[int], hparams: Any = None) -> Any:
-    """Initial states for every run, stacked on axis 0 (one jit, vmapped)."""
+def init_runs(init_fn: Callable, seeds: Sequence[int], hparams: Any = None, mesh: Any = None) -> Any:
+    """Initial states for every run, stacked on axis 0 (one jit, vmapped); with a mesh, made
+    directly split over its 'seeds' axis."""
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(run_keys(seeds))
-    if hparams is None:
-        return jax.jit(jax.vmap(init_fn))(keys)
-    n = jax.tree.leaves(hparams)[0].shape[0]
-    if n != len(seeds):
-        raise ConfigError(f"hparams has {n} rows but {len(seeds)} seeds were given: one seed per row")
-    return jax.jit(jax.vmap(init_fn))(keys, hparams)
+    args = (keys,)
+    if hparams is not None:
+        n = jax.tree.leaves(hparams)[0].shape[0]
+        if n != len(seeds):
+            raise ConfigError(f"hparams has {n} rows but {len(seeds)} seeds were given: one seed per row")
+        args = (keys, hparams)
+    if mesh is None:
+        return jax.jit(jax.vmap(init_fn))(*args)
+    sharding.check_runs(mesh, len(seeds))
+    runs = sharding.run_sharding(mesh)
+    with _in_mesh(mesh):
+        return jax.jit(jax.vmap(init_fn), out_shardings=runs)(*sharding.place(args, runs))
 
 
 class Checkpointer:
@@ -179,6 +205,7 @@ def train(
     run_dir: str | None = None,
     eval_fn: Callable[[Any, int], dict] | None = None,
     state: Any = None,
+    mesh: Any = None,
 ) -> TrainResult:
     """Train `len(seeds)` runs in one vmapped jit. See the module docstring.
 
@@ -186,6 +213,9 @@ def train(
     chunks (it may jit and vmap internally, e.g. an MJX evaluation of every run's policy).
     `state` (stacked) replaces `init_fn` when given, e.g. to continue from a pretrained state.
     With `run_dir`, checkpoints and logs go there and the run resumes from its latest checkpoint.
+    `mesh` (a `jax.sharding.Mesh` from `sharding.make_mesh`) spreads runs over its 'seeds' axis
+    and `shard_batch`ed batches over its 'data' axis; the result's state stays sharded. A
+    checkpoint restores onto whatever mesh (or none) the resuming call uses.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -193,9 +223,15 @@ def train(
     if len(set(seeds)) != len(seeds) and hparams is None:
         raise ConfigError(f"seeds repeat: {seeds}")
     n_runs = len(seeds)
+    if mesh is not None:
+        sharding.check_runs(mesh, n_runs)
     if state is None:
-        state = init_runs(init_fn, seeds, hparams)
+        state = init_runs(init_fn, seeds, hparams, mesh=mesh)
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(run_keys(seeds))
+    if mesh is not None:
+        state = sharding.place(state, sharding.run_sharding(mesh))
+        keys = sharding.place(keys, sharding.run_sharding(mesh))
+        data = sharding.place(data, sharding.replicated(mesh))
 
     ckpt = logger = None
     start = 0
@@ -208,7 +244,13 @@ def train(
             start = int(latest)
         logger = MetricsLogger(run_dir, cfg.desc, tensorboard=cfg.tensorboard, truncate_after=start)
 
-    chunk = make_chunk_fn(step_fn, cfg.log_every)
+    chunk = make_chunk_fn(step_fn, cfg.log_every, mesh=mesh)
+    if mesh is None:
+        def step_array(i):
+            return jnp.asarray(i, jnp.int32)
+    else:  # a global (replicated) scalar, which multi-host jit needs
+        def step_array(i):
+            return sharding.place(np.asarray(i, np.int32), sharding.replicated(mesh))
     total = _ceil_to(cfg.num_steps, cfg.log_every)
     ckpt_every = _ceil_to(cfg.checkpoint_every, cfg.log_every) if cfg.checkpoint_every else 0
     eval_every = _ceil_to(cfg.eval_every, cfg.log_every) if cfg.eval_every else 0
@@ -240,7 +282,8 @@ def train(
     try:
         while step < total:
             t0 = time.perf_counter()
-            state, metrics = chunk(state, data, keys, jnp.asarray(step, jnp.int32))
+            with _in_mesh(mesh):
+                state, metrics = chunk(state, data, keys, step_array(step))
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             if step > start:  # the first chunk of a call includes compilation
