@@ -20,6 +20,7 @@ reward shaping r' = scale * r + shift exactly to a c-step reward: scale * R + sh
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -149,23 +150,40 @@ def flat_transitions(dataset: Dataset) -> Transitions:
 
 # ----------------------------------------------------------------------------- encoding
 
-EncodeFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
-
-
-def _encode_fn(primitives: Any) -> EncodeFn:
-    """(obs (B,c,ds), act (B,c,da), mask (B,c)) -> (mu, log_std) from a Primitives object, an
-    (params, OPALConfig) pair, or a plain function."""
-    if callable(primitives) and not hasattr(primitives, "encode"):
-        return primitives
+def _encoder_spec(primitives: Any) -> tuple[tuple[str, Any], Any]:
+    """-> ((kind, static part), params) for a Primitives object, an (params, OPALConfig) pair,
+    or a plain fn(obs, act, mask) -> (mu, log_std)."""
+    if hasattr(primitives, "params") and hasattr(primitives, "config"):
+        primitives = (primitives.params, primitives.config)
     if isinstance(primitives, tuple) and len(primitives) == 2:
-        from opal_jax.agents import opal
-
         params, cfg = primitives
-        return lambda o, a, m: opal.encode(params, cfg, o, a, m)
-    if hasattr(primitives, "encode"):
-        return lambda o, a, m: primitives.encode(o, a, m)
+        return ("opal", cfg), params
+    if callable(primitives):
+        return ("fn", primitives), None
     raise ConfigError(f"cannot encode windows with {type(primitives).__name__}: pass Primitives, "
                       "(params, OPALConfig) or fn(obs, act, mask) -> (mu, log_std)")
+
+
+@functools.lru_cache(maxsize=8)
+def _chunk_encoder(spec: tuple[str, Any], sample: bool) -> Callable:
+    # Parameters and the flat arrays are arguments, not closed-over constants: one compilation
+    # serves every seed's primitives, and XLA never embeds a 1e6-row dataset in the program.
+    kind, static = spec
+    if kind == "opal":
+        from opal_jax.agents import opal
+
+        encode = lambda p, o, a, m: opal.encode(p, static, o, a, m)
+    else:
+        encode = lambda p, o, a, m: static(o, a, m)
+
+    @jax.jit
+    def run(params, obs, act, idx, m, k):
+        mu, log_std = encode(params, obs[idx], act[idx], m)
+        if sample:
+            return mu + jnp.exp(log_std) * jax.random.normal(k, mu.shape, mu.dtype)
+        return mu
+
+    return run
 
 
 def encode_windows(primitives: Any, dataset: Dataset, index: np.ndarray, mask: np.ndarray,
@@ -176,17 +194,10 @@ def encode_windows(primitives: Any, dataset: Dataset, index: np.ndarray, mask: n
         raise ConfigError(f"z_mode must be 'mean' or 'sample', got {z_mode!r}")
     if z_mode == "sample" and key is None:
         raise ConfigError("z_mode='sample' needs a PRNG key")
-    encode = _encode_fn(primitives)
+    spec, params = _encoder_spec(primitives)
+    run = _chunk_encoder(spec, z_mode == "sample")
     obs, act = jnp.asarray(dataset.observations), jnp.asarray(dataset.actions)
     key = jax.random.PRNGKey(0) if key is None else key
-
-    @jax.jit
-    def run(idx, m, k):
-        mu, log_std = encode(obs[idx], act[idx], m)
-        if z_mode == "sample":
-            return mu + jnp.exp(log_std) * jax.random.normal(k, mu.shape, mu.dtype)
-        return mu
-
     M = index.shape[0]
     chunk = max(1, min(chunk, M))
     out = []
@@ -196,7 +207,8 @@ def encode_windows(primitives: Any, dataset: Dataset, index: np.ndarray, mask: n
         if n < chunk:  # pad so every call has the same shape
             idx = np.concatenate([idx, np.repeat(idx[-1:], chunk - n, 0)])
             m = np.concatenate([m, np.repeat(m[-1:], chunk - n, 0)])
-        out.append(np.asarray(run(jnp.asarray(idx), jnp.asarray(m), jax.random.fold_in(key, i)))[:n])
+        z = run(params, obs, act, jnp.asarray(idx), jnp.asarray(m), jax.random.fold_in(key, i))
+        out.append(np.asarray(z)[:n])
     return np.concatenate(out).astype(np.float32)
 
 
