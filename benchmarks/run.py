@@ -14,8 +14,10 @@ GPU; --quick uses a small network (H=32, 2 GRU layers) and few updates, for a CP
 Registry (`--only` picks entries; default all):
   opal        opal_jax.agents.opal update (sampling included), fast BiGRU, each batch size
   opal_refgru the same update with the reference flax nn.RNN(GRUCell) encoder GRU
+  gru         the encoder GRU alone, forward+backward: reference vs fast (rolled / unrolled /
+              autodiff backward)
   opal_seeds  `--seeds` independent runs vmapped in one jit (throughput, windows/s)
-  gru         the encoder GRU alone, forward+backward: reference vs fast (rolled / unrolled)
+  opal_autodiff  ablation: fast BiGRU with autodiff's backward pass (smallest batch)
   torch       benchmarks/torch_opal.py (plain PyTorch, cuDNN GRU) if torch imports
   envs        benchmarks/envs_bench.py:run(quick) if that file exists
 """
@@ -26,6 +28,7 @@ import argparse
 import contextlib
 import dataclasses
 import datetime as dt
+import functools
 import importlib
 import importlib.util
 import json
@@ -59,6 +62,8 @@ class BenchConfig:
     """Timed calls per figure (median reported)."""
     max_seconds: float = float("inf")
     """Skip the remaining benchmarks once this much wall time has passed."""
+    hlo_dir: str | None = None
+    """Write the optimized HLO of each OPAL update at the smallest batch here (for reading)."""
     hidden_override: int | None = None
     """Width H instead of the default (paper 200; --quick 32)."""
     gru_layers_override: int | None = None
@@ -246,7 +251,13 @@ def _time_opal(ctx: Context, what: str, batch: int, seeds: int = 1) -> dict:
     loss = np.asarray(out[1])
     if not np.all(np.isfinite(loss)):
         raise FloatingPointError(f"{what}: loss {loss}")
-    kernels = count_kernels(compiled.as_text(), k)
+    hlo = compiled.as_text()
+    kernels = count_kernels(hlo, k)
+    if cfg.hlo_dir and batch == min(cfg.batches):
+        import pathlib
+
+        pathlib.Path(cfg.hlo_dir).mkdir(parents=True, exist_ok=True)
+        (pathlib.Path(cfg.hlo_dir) / f"{what}_b{batch}_s{seeds}.hlo.txt").write_text(hlo)
     return ctx.row(what, batch, k / t, seeds=seeds, compile_s=round(first, 2), updates_timed=k,
                    final_loss=float(np.mean(loss)), **kernels)
 
@@ -254,6 +265,14 @@ def _time_opal(ctx: Context, what: str, batch: int, seeds: int = 1) -> dict:
 def bench_opal(ctx: Context) -> None:
     for b in ctx.cfg.batches:
         _time_opal(ctx, "opal_jax", b)
+
+
+def bench_opal_autodiff_gru(ctx: Context) -> None:
+    """Ablation: the fast BiGRU with autodiff's backward pass instead of the hand-written one."""
+    from opal_jax.nets.gru import BiGRU
+
+    with encoder_gru(functools.partial(BiGRU, custom_vjp=False)):
+        _time_opal(ctx, "opal_jax_autodiff_gru", min(ctx.cfg.batches))
 
 
 def bench_opal_refgru(ctx: Context) -> None:
@@ -280,6 +299,7 @@ def bench_gru(ctx: Context) -> None:
     k = cfg.updates_per_call(batch)
     variants = {"bigru_reference": BiGRUReference(cfg.hidden, cfg.gru_layers),
                 "bigru_fast_rolled": BiGRU(cfg.hidden, cfg.gru_layers, unroll=1),
+                "bigru_fast_autodiff": BiGRU(cfg.hidden, cfg.gru_layers, custom_vjp=False),
                 "bigru_fast": BiGRU(cfg.hidden, cfg.gru_layers)}
     for what, model in variants.items():
         params = jax.jit(model.init)(jax.random.key(1), x)
@@ -333,8 +353,9 @@ REGISTRY: dict[str, Callable[[Context], None]] = {
     "torch": bench_torch,
     "opal": bench_opal,
     "opal_refgru": bench_opal_refgru,
-    "opal_seeds": bench_opal_seeds,
     "gru": bench_gru,
+    "opal_seeds": bench_opal_seeds,
+    "opal_autodiff": bench_opal_autodiff_gru,
     "envs": bench_envs,
 }
 
@@ -345,7 +366,7 @@ def add_ratios(rows: list[dict]) -> None:
     update; GRU rows: the reference GRU."""
     index = {(r["what"], r.get("batch")): r for r in rows}
     for r in rows:
-        refs = {"bigru_fast": ["bigru_reference"], "bigru_fast_rolled": ["bigru_reference"]}.get(
+        refs = {k: ["bigru_reference"] for k in ("bigru_fast", "bigru_fast_rolled", "bigru_fast_autodiff")}.get(
             r["what"], ["torch_reference", "opal_jax_reference_gru"] if r["what"].startswith("opal_jax") else [])
         for ref in refs:
             ref_row = index.get((ref, r["batch"]))
@@ -378,6 +399,7 @@ def parse_args(argv: list[str]) -> BenchConfig:
     p.add_argument("--seeds", type=int, default=8, help="vmapped runs for opal_seeds")
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--max-seconds", type=float, default=float("inf"))
+    p.add_argument("--hlo-dir", default=None, help="write optimized HLO of the OPAL updates here")
     p.add_argument("--hidden", type=int, default=None, help="width H (default 200; --quick 32)")
     p.add_argument("--gru-layers", type=int, default=None, help="GRU layers (default 4; --quick 2)")
     a = p.parse_args(argv)
@@ -390,7 +412,7 @@ def parse_args(argv: list[str]) -> BenchConfig:
     if any(b < 1 for b in batches) or any(v < 1 for v in sizes):
         p.error("--batches, --seeds, --reps, --hidden and --gru-layers must be positive")
     return BenchConfig(quick=a.quick, only=only, out=a.out, batches=batches, seeds=a.seeds, reps=a.reps,
-                       max_seconds=a.max_seconds, hidden_override=a.hidden, gru_layers_override=a.gru_layers)
+                       max_seconds=a.max_seconds, hlo_dir=a.hlo_dir, hidden_override=a.hidden, gru_layers_override=a.gru_layers)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ The cell is flax's GRUCell exactly (gates r, z, n; only the hidden `n` projectio
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -64,6 +65,10 @@ class BiGRU(nn.Module):
     # Unroll factor of the time loop: True unrolls fully (best for short windows); an int
     # keeps a rolled loop for long sequences where compile time would grow with T.
     unroll: int | bool = True
+    # Hand-written backward pass (`bigru_layer_vjp`): per step one gate-gradient fusion and one
+    # batched matmul, and the weight gradients of all steps as single matmuls afterwards,
+    # instead of autodiff's per-step weight-gradient matmuls. Same function, same gradients.
+    custom_vjp: bool = True
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -78,42 +83,112 @@ class BiGRU(nn.Module):
             bi = self.param(f"layer_{layer}_input_bias", nn.initializers.zeros_init(), (2, 3 * h))
             wh = self.param(f"layer_{layer}_recurrent_kernel", _recurrent_kernel_init, (2, h, 3 * h))
             bh = self.param(f"layer_{layer}_recurrent_bias", nn.initializers.zeros_init(), (2, h))
-            x = bigru_layer(x, wi, bi, wh, bh, unroll=self.unroll)
+            layer_fn = bigru_layer_vjp if self.custom_vjp else bigru_layer
+            x = layer_fn(x, wi, bi, wh, bh, self.unroll)
         return x
 
 
-def bigru_layer(
-    x: jnp.ndarray,
-    input_kernel: jnp.ndarray,
-    input_bias: jnp.ndarray,
-    recurrent_kernel: jnp.ndarray,
-    recurrent_bias: jnp.ndarray,
-    unroll: int | bool = True,
-) -> jnp.ndarray:
-    """One bidirectional layer: (B, T, D) -> (B, T, 2H)."""
-    hidden = recurrent_kernel.shape[1]
-    batch, steps, d_in = x.shape
-    # One GEMM for every step, direction and gate: (B*T, D) @ (D, 2*3H).
-    xi = (x.reshape(batch * steps, d_in) @ input_kernel.reshape(d_in, -1)).reshape(batch, steps, 2, 3 * hidden)
-    xi = xi + input_bias
-    # Time-major, and the backward direction's inputs reversed so both walk the same index.
-    xi = jnp.transpose(xi, (1, 2, 0, 3))  # (T, 2, B, 3H)
-    xi = jnp.stack([xi[:, 0], xi[::-1, 1]], axis=1)
-    b_hn = recurrent_bias[:, None, :]
+def _time_major(xi: jnp.ndarray) -> jnp.ndarray:
+    """(B, T, 2, G) -> (T, 2, B, G) with the backward direction's time reversed, so both
+    directions walk the same index."""
+    xi = jnp.transpose(xi, (1, 2, 0, 3))
+    return jnp.stack([xi[:, 0], xi[::-1, 1]], axis=1)
 
-    def step(h: jnp.ndarray, xt: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        gh = jnp.einsum("kbh,khg->kbg", h, recurrent_kernel)  # both directions, one batched matmul
-        r = jax.nn.sigmoid(xt[..., :hidden] + gh[..., :hidden])
-        z = jax.nn.sigmoid(xt[..., hidden : 2 * hidden] + gh[..., hidden : 2 * hidden])
-        n = jnp.tanh(xt[..., 2 * hidden :] + r * (gh[..., 2 * hidden :] + b_hn))
-        h = (1.0 - z) * n + z * h
-        return h, h
 
-    h0 = jnp.zeros((2, batch, hidden), xi.dtype)
-    _, ys = jax.lax.scan(step, h0, xi, unroll=unroll)  # (T, 2, B, H)
+def _from_time_major(a: jnp.ndarray) -> jnp.ndarray:
+    """The inverse of `_time_major`: (T, 2, B, G) -> (B, T, 2, G)."""
+    a = jnp.stack([a[:, 0], a[::-1, 1]], axis=1)
+    return jnp.transpose(a, (2, 0, 1, 3))
+
+
+def _batch_major(ys: jnp.ndarray) -> jnp.ndarray:
+    """(T, 2, B, H) time-major outputs -> (B, T, 2H), [forward, backward] in true time order."""
     fwd = jnp.transpose(ys[:, 0], (1, 0, 2))
     bwd = jnp.transpose(ys[::-1, 1], (1, 0, 2))
     return jnp.concatenate([fwd, bwd], axis=-1)
+
+
+def _input_projection(x, input_kernel, input_bias):
+    """One GEMM for every step, direction and gate: (B*T, D) @ (D, 2*3H) -> (T, 2, B, 3H)."""
+    batch, steps, d_in = x.shape
+    xi = (x.reshape(batch * steps, d_in) @ input_kernel.reshape(d_in, -1)).reshape(batch, steps, 2, -1)
+    return _time_major(xi + input_bias)
+
+
+def _recurrence(xi, recurrent_kernel, recurrent_bias, unroll, save: bool):
+    """Run both directions over time. Returns the hidden states (T, 2, B, H) and, with `save`,
+    what the backward pass needs: h_{t-1}, r, z, n and W_hn h_{t-1} + b_hn per step."""
+    hidden = recurrent_kernel.shape[1]
+    b_hn = recurrent_bias[:, None, :]
+
+    def step(h, xt):
+        gh = jnp.einsum("kbh,khg->kbg", h, recurrent_kernel)  # both directions, one batched matmul
+        r = jax.nn.sigmoid(xt[..., :hidden] + gh[..., :hidden])
+        z = jax.nn.sigmoid(xt[..., hidden : 2 * hidden] + gh[..., hidden : 2 * hidden])
+        hn = gh[..., 2 * hidden :] + b_hn
+        n = jnp.tanh(xt[..., 2 * hidden :] + r * hn)
+        h_new = (1.0 - z) * n + z * h
+        return h_new, ((h_new, h, r, z, n, hn) if save else h_new)
+
+    h0 = jnp.zeros(xi.shape[1:3] + (hidden,), xi.dtype)
+    _, out = jax.lax.scan(step, h0, xi, unroll=unroll)
+    return out
+
+
+def bigru_layer(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll: int | bool = True):
+    """One bidirectional layer: (B, T, D) -> (B, T, 2H) (autodiff backward pass)."""
+    xi = _input_projection(x, input_kernel, input_bias)
+    return _batch_major(_recurrence(xi, recurrent_kernel, recurrent_bias, unroll, save=False))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def bigru_layer_vjp(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll=True):
+    """`bigru_layer` with a hand-written backward pass (same values, same gradients)."""
+    return bigru_layer(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll)
+
+
+def _layer_fwd(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll):
+    xi = _input_projection(x, input_kernel, input_bias)
+    hs, h_prev, r, z, n, hn = _recurrence(xi, recurrent_kernel, recurrent_bias, unroll, save=True)
+    return _batch_major(hs), (x, input_kernel, recurrent_kernel, h_prev, r, z, n, hn)
+
+
+def _layer_bwd(unroll, res, dy):
+    x, input_kernel, recurrent_kernel, h_prev, r, z, n, hn = res
+    hidden = recurrent_kernel.shape[1]
+    batch, steps, d_in = x.shape
+    # dy (B, T, 2H) -> time-major per direction, the same reindexing as the outputs got.
+    dh_out = _time_major(dy.reshape(batch, steps, 2, hidden))
+    wh_t = jnp.swapaxes(recurrent_kernel, 1, 2)  # (2, 3H, H)
+
+    def step(dh_next, inputs):
+        dh_o, hp, r_t, z_t, n_t, hn_t = inputs
+        dh = dh_o + dh_next
+        # h = (1 - z) n + z h_prev;  n = tanh(a_n), a_n = x_n + r hn;  r, z = sigmoid(.)
+        da_n = dh * (1.0 - z_t) * (1.0 - n_t * n_t)
+        da_r = da_n * hn_t * r_t * (1.0 - r_t)
+        da_z = dh * (hp - n_t) * z_t * (1.0 - z_t)
+        d_hn = da_n * r_t
+        dxi = jnp.concatenate([da_r, da_z, da_n], axis=-1)
+        dgh = jnp.concatenate([da_r, da_z, d_hn], axis=-1)
+        dh_prev = dh * z_t + jnp.einsum("kbg,kgh->kbh", dgh, wh_t)
+        return dh_prev, (dxi, dgh)
+
+    dh0 = jnp.zeros_like(dh_out[0])
+    _, (dxi, dgh) = jax.lax.scan(step, dh0, (dh_out, h_prev, r, z, n, hn), reverse=True, unroll=unroll)
+    # Weight gradients of all steps at once: one contraction over (time, batch) each.
+    d_recurrent_kernel = jnp.einsum("tkbh,tkbg->khg", h_prev, dgh)
+    d_recurrent_bias = jnp.sum(dgh[..., 2 * hidden :], axis=(0, 2))
+    dxi = _from_time_major(dxi)  # (B, T, 2, 3H) in true time order
+    d_input_bias = jnp.sum(dxi, axis=(0, 1))
+    dxi_flat = dxi.reshape(batch * steps, -1)
+    x_flat = x.reshape(batch * steps, d_in)
+    d_input_kernel = (x_flat.T @ dxi_flat).reshape(input_kernel.shape)
+    dx = (dxi_flat @ input_kernel.reshape(d_in, -1).T).reshape(x.shape)
+    return dx, d_input_kernel, d_input_bias, d_recurrent_kernel, d_recurrent_bias
+
+
+bigru_layer_vjp.defvjp(_layer_fwd, _layer_bwd)
 
 
 class BiGRUReference(nn.Module):

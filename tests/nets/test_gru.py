@@ -35,11 +35,14 @@ def test_outputs_equal_reference(hidden, num_layers, steps, unroll):
     fast_params = reference_to_fast(ref_params, num_layers)
     y_ref = jax.jit(BiGRUReference(hidden, num_layers).apply)(ref_params, x)
     y_fast = jax.jit(BiGRU(hidden, num_layers, unroll=unroll).apply)(fast_params, x)
+    y_plain = jax.jit(BiGRU(hidden, num_layers, unroll=unroll, custom_vjp=False).apply)(fast_params, x)
+    np.testing.assert_array_equal(y_fast, y_plain)
     assert y_fast.shape == (3, steps, 2 * hidden)
     assert _rel(y_fast, y_ref) < 1e-5
 
 
-def test_gradients_equal_reference():
+@pytest.mark.parametrize("custom_vjp", [True, False])
+def test_gradients_equal_reference(custom_vjp):
     hidden, num_layers = 5, 2
     key = jax.random.key(7)
     x = jax.random.normal(key, (4, 5, 3))
@@ -50,7 +53,7 @@ def test_gradients_equal_reference():
         return jnp.sum((BiGRUReference(hidden, num_layers).apply(p, x) - target) ** 2)
 
     def loss_fast(p, x):
-        return jnp.sum((BiGRU(hidden, num_layers).apply(p, x) - target) ** 2)
+        return jnp.sum((BiGRU(hidden, num_layers, custom_vjp=custom_vjp).apply(p, x) - target) ** 2)
 
     g_ref, gx_ref = jax.jit(jax.grad(loss_ref, argnums=(0, 1)))(ref_params, x)
     g_fast, gx_fast = jax.jit(jax.grad(loss_fast, argnums=(0, 1)))(reference_to_fast(ref_params, num_layers), x)
