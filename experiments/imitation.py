@@ -1,0 +1,478 @@
+"""Few-shot imitation with primitives (paper Sec. 5.2, appendix A.1): BC+OPAL against BC.
+
+    python -m opal_jax imitation --env antmaze-medium-diverse --num-demos 10 --seeds 0,1,2,3
+
+1. Expert demos: the planner + controller (the data-collection expert) drive from the
+   evaluation start to the evaluation goal; only successful episodes are kept, cut at success.
+2. BC+OPAL (`bc_opal`): every length-c window of every demo (offsets k = 0..T-c) is labelled
+   with the encoder, z_k = q_phi(z | tau_k) (mean, or a sample with --label sample); the task
+   policy pi_psi(z|s_k) is fit by Gaussian max-likelihood on (s_k, z_k), and the primitive
+   policy is fine-tuned on the same windows with latent-conditioned BC, -sum_t log pi(a_t|s_t,z_k).
+   Evaluation is hierarchical: z from pi_psi every c steps, actions from pi_theta in between.
+3. Baselines: `bc_pretrained`, BC pre-trained on the whole undirected dataset and then on the
+   demos (the paper's fair BC); `bc`, BC on the demos only.
+
+Each method trains every seed in one vmapped jit (`train/loop.py`), evaluates 100 episodes per
+seed, and writes `results/<env>/<method>.json` (see `write_results`).
+
+The primitives come from `--primitives DIR` (a saved `Primitives`); when that directory does not
+exist they are pre-trained here on `--dataset` and saved there (helpers shared with
+`experiments/online.py`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from opal_jax.errors import ConfigError
+
+# --------------------------------------------------------------------------- shared helpers
+
+
+def parse_seeds(seeds: str) -> list[int]:
+    try:
+        out = [int(s) for s in str(seeds).split(",") if s.strip() != ""]
+    except ValueError:
+        raise ConfigError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
+    if not out:
+        raise ConfigError("--seeds is empty")
+    return out
+
+
+def dataset_env_name(env: str) -> str:
+    """'antmaze-medium' or 'antmaze-medium-diverse' -> 'antmaze-medium-diverse' (results dir)."""
+    from opal_jax.envs.registry import parse_name
+
+    return parse_name(env).dataset_name
+
+
+@functools.lru_cache(maxsize=8)
+def cached_env(name: str, **kwargs):
+    """make_env(name), one object per name: compiled rollouts cached per env are reused."""
+    from opal_jax.envs.registry import make_env
+
+    return make_env(name, **kwargs)
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
+def write_results(out_dir: str, env: str, method: str, payload: dict) -> str:
+    """results/<env>/<method>.json. Every file has env, method, seeds, `final_success` (one
+    success rate per seed, in [0, 1]), `curves` (x values and per-seed y values), `config`,
+    `wall_clock_s` and `device`; the rest is method-specific."""
+    path = os.path.join(out_dir, env, f"{method}.json")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(payload, f, indent=1, default=_json_default)
+    return path
+
+
+def _json_default(x):
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
+
+
+def load_dataset_for(env: str, path: str | None):
+    from opal_jax.data import load_dataset
+
+    path = path or os.path.join("data", f"{dataset_env_name(env)}.hdf5")
+    if not os.path.exists(path):
+        raise ConfigError(f"dataset {path} not found: generate it first, e.g. "
+                          f"`python -m opal_jax data generate --env {dataset_env_name(env)}`, or pass --dataset")
+    return load_dataset(path)
+
+
+@dataclasses.dataclass(frozen=True)
+class PrimitiveSettings:
+    """How to get primitives: load `path`, or pre-train (and save there) when it is missing."""
+
+    path: str
+    c: int = 10
+    latent_dim: int = 8
+    hidden: int = 200
+    gru_layers: int = 4
+    steps: int = 20_000
+    batch_size: int = 50
+    seed: int = 0
+
+
+def get_primitives(settings: PrimitiveSettings, dataset_fn, progress: bool = True):
+    """Load `settings.path`, or pre-train OPAL on `dataset_fn()` (one seed) and save it there."""
+    from opal_jax.primitives import Primitives
+
+    if os.path.exists(os.path.join(settings.path, "config.json")):
+        prim = Primitives.load(settings.path)
+        print(f"[primitives] loaded {settings.path} (c={prim.c}, dim z={prim.latent_dim})")
+        return prim
+    from opal_jax.agents import opal
+    from opal_jax.train.loop import TrainConfig, train, unstack
+
+    ds = dataset_fn()
+    cfg = opal.OPALConfig(obs_dim=ds.obs_dim, act_dim=ds.action_dim, c=settings.c, latent_dim=settings.latent_dim,
+                          hidden=settings.hidden, gru_layers=settings.gru_layers, batch_size=settings.batch_size)
+    data = ds.to_device(settings.c)
+    print(f"[primitives] pre-training OPAL on {ds} for {settings.steps} updates")
+    res = train(lambda k: opal.init(k, cfg), opal.make_step_fn(cfg), data,
+                TrainConfig(num_steps=settings.steps, log_every=min(500, max(1, settings.steps)),
+                            progress=progress, desc="opal"), seeds=[settings.seed])
+    prim = Primitives.from_state(unstack(res.state, 0), cfg)
+    prim.save(settings.path)
+    print(f"[primitives] saved {settings.path}")
+    return prim
+
+
+# ------------------------------------------------------------------------ Gaussian BC
+
+
+@struct.dataclass
+class BCState:
+    params: Any
+    opt_state: Any
+    steps: jax.Array
+
+
+def gaussian_policy(out_dim: int, hidden: tuple[int, ...]):
+    """pi(y | s): MLP with a diagonal Gaussian head (task policy over z, or a BC actor whose mode is
+    clipped to the action box at evaluation)."""
+    from opal_jax.nets.actors import GaussianActor
+
+    return GaussianActor(out_dim, hidden=tuple(hidden), squash=False)
+
+
+def _adam(lr):
+    return optax.inject_hyperparams(optax.adam)(learning_rate=lr)
+
+
+def make_bc(in_dim: int, out_dim: int, hidden: tuple[int, ...], lr: float, batch_size: int):
+    """Gaussian max-likelihood regression s -> y. data = {'x': (N, in_dim), 'y': (N, out_dim)}."""
+    net = gaussian_policy(out_dim, hidden)
+
+    def init_fn(key):
+        params = net.init(key, jnp.zeros((1, in_dim)))
+        return BCState(params, _adam(lr).init(params), jnp.zeros((), jnp.int32))
+
+    def step_fn(state, data, key):
+        idx = jax.random.randint(key, (batch_size,), 0, data["x"].shape[0])
+        x, y = data["x"][idx], data["y"][idx]
+
+        def loss(p):
+            dist = net.apply(p, x)
+            return -jnp.mean(dist.log_prob(y)), jnp.mean(jnp.square(dist.mode() - y))
+
+        (nll, mse), g = jax.value_and_grad(loss, has_aux=True)(state.params)
+        upd, opt = _adam(lr).update(g, state.opt_state, state.params)
+        return (BCState(optax.apply_updates(state.params, upd), opt, state.steps + 1),
+                {"nll": nll, "mse": mse})
+
+    return net, init_fn, step_fn
+
+
+@struct.dataclass
+class BCOpalState:
+    task: BCState
+    decoder: Any
+    decoder_opt: Any
+
+
+def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, batch_size: int,
+                 finetune: bool = True):
+    """Task-policy BC on (s_k, z_k) and latent-conditioned BC of the decoder on the same windows,
+    one update of each per step. data = {'x', 'y' (z labels), 'win_obs', 'win_act'}."""
+    from opal_jax import primitives as P
+
+    net, task_init, task_step = make_bc(prim.config.obs_dim, prim.latent_dim, hidden, lr, batch_size)
+
+    def init_fn(key):
+        dec = prim.params["decoder"]
+        return BCOpalState(task_init(key), dec, _adam(decoder_lr).init(dec))
+
+    def step_fn(state, data, key):
+        k_task, k_dec = jax.random.split(key)
+        task, m = task_step(state.task, data, k_task)
+        if not finetune:
+            return state.replace(task=task), m
+        idx = jax.random.randint(k_dec, (batch_size,), 0, data["win_obs"].shape[0])
+        obs, act, z = data["win_obs"][idx], data["win_act"][idx], data["y"][idx]
+        z_seq = jnp.broadcast_to(z[:, None, :], obs.shape[:2] + z.shape[-1:])
+
+        def loss(dec):
+            lp = P.action_log_prob(P.with_decoder_params(prim, dec), obs, z_seq, act)
+            return -jnp.mean(jnp.sum(lp, axis=-1))
+
+        nll, g = jax.value_and_grad(loss)(state.decoder)
+        upd, opt = _adam(decoder_lr).update(g, state.decoder_opt, state.decoder)
+        return (BCOpalState(task, optax.apply_updates(state.decoder, upd), opt),
+                {**m, "decoder_nll": nll})
+
+    return net, init_fn, step_fn
+
+
+# ------------------------------------------------------------------------------- demos
+
+
+@functools.lru_cache(maxsize=8)
+def _demo_rollout(env, controller, planner, action_noise: float, horizon: int):
+    """jit(vmap(episode))(controller_params, keys): cached so repeated collections reuse it."""
+    from opal_jax.envs.controllers import planner_policy
+
+    policy = planner_policy(planner, controller)
+
+    def episode(controller_params, key):
+        k_reset, k_run = jax.random.split(key)
+        s0 = env.reset(k_reset)
+
+        def step(c, k):
+            s, done = c
+            k_pol, k_noise = jax.random.split(k)
+            a, _ = policy(controller_params, s.obs, s.info["goal"], k_pol)
+            a = jnp.clip(a + action_noise * jax.random.normal(k_noise, a.shape), -1.0, 1.0)
+            nxt = env.step(s, a)
+            alive = done <= 0
+            s_new = jax.tree.map(lambda x, y: jnp.where(alive, x, y), nxt, s)
+            return (s_new, jnp.where(alive, nxt.done, done)), (s.obs, a, nxt.reward, nxt.done, alive,
+                                                                nxt.metrics["success"])
+
+        _, traj = jax.lax.scan(step, (s0, s0.done), jax.random.split(k_run, horizon))
+        return traj
+
+    return jax.jit(jax.vmap(episode, in_axes=(None, 0)))
+
+
+def collect_demos(env, controller, controller_params, planner, num_demos: int, key: jax.Array, *,
+                  action_noise: float = 0.0, batch: int | None = None, max_rounds: int = 20,
+                  horizon: int | None = None) -> tuple[list[dict], float]:
+    """`num_demos` successful episodes of planner + controller on `env` (its evaluation task:
+    start at the reset cell, goal near the evaluation cell, done on success), each cut at its
+    success step (a terminal). Returns (episodes, success rate of all episodes tried)."""
+    horizon = int(horizon or env.horizon)
+    batch = int(batch or max(2 * num_demos, 4))
+    run = _demo_rollout(env, controller, planner, float(action_noise), horizon)
+    demos, tried, succeeded = [], 0, 0
+    for r in range(max_rounds):
+        obs, act, rew, done, alive, success = jax.device_get(run(controller_params, jax.random.split(jax.random.fold_in(key, r), batch)))
+        for i in range(batch):
+            tried += 1
+            ended = np.flatnonzero(np.asarray(done[i]) > 0)
+            if ended.size == 0 or not success[i, ended[0]] > 0:
+                continue
+            succeeded += 1
+            t = int(ended[0]) + 1
+            if len(demos) < num_demos:
+                term = np.zeros(t, bool)
+                term[-1] = True
+                demos.append({"observations": obs[i, :t], "actions": act[i, :t], "rewards": rew[i, :t],
+                              "terminals": term})
+        if len(demos) >= num_demos:
+            break
+    if len(demos) < num_demos:
+        raise ConfigError(f"the expert succeeded in only {succeeded} of {tried} episodes "
+                          f"({len(demos)} < {num_demos} demos); lower --demo-noise or check the controller")
+    return demos, succeeded / max(tried, 1)
+
+
+def demo_windows(demos_ds, c: int):
+    """Every window of every demo (offsets k = 0..T-c of each episode), as numpy arrays."""
+    from opal_jax.data import all_windows
+
+    return all_windows(demos_ds, c)
+
+
+# -------------------------------------------------------------------------------- main
+
+
+@dataclasses.dataclass(frozen=True)
+class ImitationConfig:
+    """Few-shot imitation: BC+OPAL vs BC (paper Table 2)."""
+
+    env: str = "antmaze-medium-diverse"
+    """Env / dataset name."""
+    num_demos: int = 10
+    """Successful expert demonstrations (paper: 10)."""
+    seeds: str = "0"
+    """Comma-separated seeds, trained together in one vmapped jit."""
+    methods: str = "bc_opal,bc_pretrained,bc"
+    """Which of bc_opal, bc_pretrained, bc to run."""
+    dataset: str | None = None
+    """Undirected dataset (default data/<env>-diverse.hdf5): primitives and the BC pre-training."""
+    primitives: str | None = None
+    """Saved Primitives directory (default runs/<env>/primitives); pre-trained there if missing."""
+    c: int = 10
+    """Primitive length (pre-training only)."""
+    latent_dim: int = 8
+    """dim z (pre-training only)."""
+    opal_hidden: int = 200
+    """OPAL width H (pre-training only)."""
+    gru_layers: int = 4
+    """Encoder GRU layers (pre-training only)."""
+    opal_steps: int = 20_000
+    """OPAL updates when pre-training here."""
+    policy_hidden: tuple[int, ...] = (256, 256, 256)
+    """Task policy and BC actor widths (paper: 3x256)."""
+    bc_steps: int = 5_000
+    """Updates on the demos (task-policy BC, decoder fine-tuning, BC baselines)."""
+    pretrain_bc_steps: int = 20_000
+    """BC updates on the whole dataset for bc_pretrained."""
+    batch_size: int = 256
+    """Batch for every BC update."""
+    lr: float = 3e-4
+    """Task policy / BC learning rate."""
+    decoder_lr: float = 3e-4
+    """Primitive fine-tuning learning rate (paper: 3e-4)."""
+    finetune_decoder: bool = True
+    """Fine-tune the primitive policy on the demo windows (paper: yes)."""
+    label: str = "mean"
+    """Latent labels: 'mean' of q(z|tau) or a 'sample'."""
+    demo_noise: float = 0.1
+    """Gaussian action noise of the expert (its demos are stochastic, as the paper's)."""
+    demo_seed: int = 10_000
+    """Seed of the demo collection (the same demos for every method and seed)."""
+    eval_episodes: int = 100
+    """Evaluation episodes per seed (D4RL: 100)."""
+    eval_horizon: int | None = None
+    """Evaluation episode length; None: the env's (700 umaze, 1000 medium/large)."""
+    out: str = "results"
+    """Results root: <out>/<env>/<method>.json."""
+    progress: bool = True
+    """Progress bars."""
+
+    def __post_init__(self):
+        bad = set(self.methods.split(",")) - {"bc_opal", "bc_pretrained", "bc"}
+        if bad:
+            raise ConfigError(f"unknown methods {sorted(bad)}; choose from bc_opal, bc_pretrained, bc")
+        if self.label not in ("mean", "sample"):
+            raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
+        if self.num_demos < 1:
+            raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
+
+
+@functools.lru_cache(maxsize=8)
+def _bc_policy(net):
+    # cached per network, so every BC method's evaluation reuses one compiled rollout
+    def policy(params, obs, key):
+        return jnp.clip(net.apply(params, obs).mode(), -1.0, 1.0)
+
+    return policy
+
+
+def run(cfg: ImitationConfig) -> dict[str, str]:
+    from opal_jax import primitives as P
+    from opal_jax.data import Dataset
+    from opal_jax.envs import eval as E
+    from opal_jax.envs.hierarchical import HierarchicalParams, hierarchical_policy
+    from opal_jax.envs.planner import get_planner
+    from opal_jax.envs.registry import make_controller, parse_name
+    from opal_jax.train.loop import TrainConfig, train, unstack
+
+    seeds = parse_seeds(cfg.seeds)
+    spec = parse_name(cfg.env)
+    env_id = spec.dataset_name
+    methods = cfg.methods.split(",")
+    env = cached_env(spec.env_name)
+    t_start = time.time()
+
+    controller, cparams = make_controller(spec.env_name)
+    demos, expert_rate = collect_demos(env, controller, cparams, get_planner(spec.maze), cfg.num_demos,
+                                       jax.random.PRNGKey(cfg.demo_seed), action_noise=cfg.demo_noise)
+    demo_ds = Dataset.from_episodes(demos, source=f"<{cfg.num_demos} expert demos>")
+    lengths = [len(d["observations"]) for d in demos]
+    print(f"[imitation] {len(demos)} demos, lengths {lengths}, expert success {expert_rate:.2f}")
+
+    dataset_cache = {}
+
+    def dataset():
+        if "ds" not in dataset_cache:
+            dataset_cache["ds"] = load_dataset_for(cfg.env, cfg.dataset)
+        return dataset_cache["ds"]
+
+    def evaluate_all(policy, params_of, init_carry=None):
+        rates = []
+        for i, seed in enumerate(seeds):
+            out = E.evaluate(env, policy, params_of(i), jax.random.PRNGKey(1_000_003 + seed),
+                             cfg.eval_episodes, init_carry=init_carry, horizon=cfg.eval_horizon)
+            rates.append(out["success_rate"])
+        return rates
+
+    def log_every(n):
+        return max(1, min(500, n))
+
+    common = {"env": env_id, "seeds": seeds, "num_demos": cfg.num_demos, "demo_lengths": lengths,
+              "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name()}
+    written = {}
+    demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
+
+    if "bc_opal" in methods:
+        t0 = time.time()
+        prim = get_primitives(PrimitiveSettings(
+            path=cfg.primitives or os.path.join("runs", env_id, "primitives"), c=cfg.c, latent_dim=cfg.latent_dim,
+            hidden=cfg.opal_hidden, gru_layers=cfg.gru_layers, steps=cfg.opal_steps), dataset, cfg.progress)
+        c = prim.c
+        win = demo_windows(demo_ds, c)
+        key = None if cfg.label == "mean" else jax.random.PRNGKey(cfg.demo_seed + 1)
+        z = jax.jit(lambda o, a: P.encode(prim, o, a, key=key))(jnp.asarray(win.observations), jnp.asarray(win.actions))
+        data = {"x": jnp.asarray(win.observations[:, 0]), "y": z, "win_obs": jnp.asarray(win.observations),
+                "win_act": jnp.asarray(win.actions)}
+        net, init_fn, step_fn = make_bc_opal(prim, cfg.policy_hidden, cfg.lr, cfg.decoder_lr, cfg.batch_size,
+                                             cfg.finetune_decoder)
+        res = train(init_fn, step_fn, data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
+                                                          progress=cfg.progress, desc="bc_opal"), seeds)
+        task_fn = lambda p, obs, k: net.apply(p, obs).mode()
+        decode_fn = lambda pr, obs, zz, k: P.decode(pr, obs, zz)
+        hp = hierarchical_policy(task_fn, decode_fn, c)
+        rates = evaluate_all(hp, lambda i: HierarchicalParams(
+            unstack(res.state, i).task.params, P.with_decoder_params(prim, unstack(res.state, i).decoder)),
+            init_carry=hp.init(prim.latent_dim))
+        written["bc_opal"] = write_results(cfg.out, env_id, "bc_opal", {
+            **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
+            "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
+            "wall_clock_s": time.time() - t0})
+        print(f"[imitation] bc_opal success per seed {rates}")
+
+    for method in ("bc_pretrained", "bc"):
+        if method not in methods:
+            continue
+        t0 = time.time()
+        net, init_fn, step_fn = make_bc(demo_ds.obs_dim, demo_ds.action_dim, cfg.policy_hidden, cfg.lr, cfg.batch_size)
+        state = None
+        if method == "bc_pretrained":
+            ds = dataset()
+            full = {"x": jnp.asarray(ds.observations), "y": jnp.asarray(ds.actions)}
+            state = train(init_fn, step_fn, full, TrainConfig(cfg.pretrain_bc_steps, log_every(cfg.pretrain_bc_steps),
+                                                              progress=cfg.progress, desc="bc pretrain"), seeds).state
+            # a fresh optimiser for the demo phase, as a separate fine-tuning run would have
+            state = jax.vmap(lambda s: s.replace(opt_state=_adam(cfg.lr).init(s.params)))(state)
+        res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
+                                                               progress=cfg.progress, desc=method), seeds, state=state)
+        rates = evaluate_all(_bc_policy(net), lambda i: unstack(res.state, i).params)
+        written[method] = write_results(cfg.out, env_id, method, {
+            **common, "method": method, "final_success": rates,
+            "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
+        print(f"[imitation] {method} success per seed {rates}")
+    print(f"[imitation] done in {time.time() - t_start:.0f}s: {written}")
+    return written
+
+
+def main(argv: list[str]) -> int:
+    import tyro
+
+    cfg = tyro.cli(ImitationConfig, args=argv)
+    run(cfg)
+    return 0

@@ -1,0 +1,96 @@
+"""Few-shot imitation: demo windowing covers every offset; the expert demos are successful
+episodes cut at success; BC learns a known map; a tiny end-to-end CLI run writes results."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import imitation
+from opal_jax.data import Dataset
+from opal_jax.errors import ConfigError
+
+
+def test_demo_windows_cover_every_offset():
+    rng = np.random.default_rng(0)
+    lengths, c = [13, 10, 25], 10
+    demos = []
+    for t in lengths:
+        term = np.zeros(t, bool)
+        term[-1] = True
+        demos.append({"observations": rng.normal(size=(t, 3)).astype(np.float32),
+                      "actions": rng.normal(size=(t, 2)).astype(np.float32), "terminals": term})
+    ds = Dataset.from_episodes(demos)
+    win = imitation.demo_windows(ds, c)
+    assert win.observations.shape == (sum(t - c + 1 for t in lengths), c, 3)
+    row = 0
+    got = {tuple(x) for x in np.asarray(win.starts)[:, None]}
+    for e, t in enumerate(lengths):
+        for k in range(t - c + 1):  # k = 0 .. T-c, every one of them
+            assert (row + k,) in got
+            i = int(np.flatnonzero(np.asarray(win.starts) == row + k)[0])
+            np.testing.assert_array_equal(win.observations[i], demos[e]["observations"][k:k + c])
+            np.testing.assert_array_equal(win.actions[i], demos[e]["actions"][k:k + c])
+            assert win.mask[i].min() == 1.0  # all real steps: no window runs past a demo's end
+        row += t
+
+
+def test_gaussian_bc_learns_a_linear_map():
+    net, init_fn, step_fn = imitation.make_bc(2, 1, (32, 32), 3e-3, 128)
+    x = jax.random.uniform(jax.random.PRNGKey(0), (512, 2), minval=-1, maxval=1)
+    data = {"x": x, "y": 0.5 * x[:, :1] - 0.25 * x[:, 1:]}
+
+    @jax.jit
+    def go(key):
+        st = init_fn(key)
+        st, m = jax.lax.scan(lambda s, k: step_fn(s, data, k), st, jax.random.split(key, 1500))
+        return st, m
+
+    st, m = go(jax.random.PRNGKey(1))
+    pred = net.apply(st.params, data["x"]).mode()
+    assert float(jnp.mean(jnp.abs(pred - data["y"]))) < 0.03
+    assert float(m["nll"][-1]) < float(m["nll"][0])
+
+
+def test_bad_config():
+    with pytest.raises(ConfigError):
+        imitation.ImitationConfig(methods="bc,nope")
+    with pytest.raises(ConfigError):
+        imitation.parse_seeds("0,a")
+
+
+@pytest.mark.slow
+def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
+    from opal_jax.data import write_d4rl
+    from opal_jax.envs.controllers import PointPD
+    from opal_jax.envs.planner import get_planner
+
+    env = imitation.cached_env("pointmaze-umaze")
+    demos, rate = imitation.collect_demos(env, PointPD(), None, get_planner("umaze"), 6, jax.random.PRNGKey(0),
+                                          action_noise=0.1, batch=4)  # main's defaults: one compile
+    assert len(demos) == 6 and rate > 0.5
+    goal = np.asarray(env.maze.eval_goal_xy)
+    for d in demos:
+        assert d["terminals"][-1] and not d["terminals"][:-1].any()
+        assert len(d["observations"]) < env.horizon
+        assert np.linalg.norm(d["observations"][0, :2] - np.asarray(env.maze.reset_xy)) < 0.2
+        assert np.linalg.norm(d["observations"][-1, :2] - goal) < 3.0  # one step before success
+    # stands in for the undirected dataset: enough for a tiny OPAL and the BC pre-training
+    path = str(tmp_path / "umaze.hdf5")
+    write_d4rl(Dataset.from_episodes(demos), path)
+    out = tmp_path / "results"
+    argv = ["--env", "pointmaze-umaze", "--num-demos", "2", "--seeds", "0,1", "--dataset", path,
+            "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
+            "--gru-layers", "1", "--opal-steps", "20", "--policy-hidden", "16", "16", "--bc-steps", "20",
+            "--pretrain-bc-steps", "20", "--batch-size", "32", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--no-progress"]
+    assert imitation.main(argv) == 0
+    for method in ("bc_opal", "bc_pretrained", "bc"):
+        res = json.loads((out / "pointmaze-umaze-diverse" / f"{method}.json").read_text())
+        assert res["method"] == method and res["seeds"] == [0, 1]
+        assert len(res["final_success"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success"])
+    assert (tmp_path / "prim" / "config.json").exists()
