@@ -1,0 +1,631 @@
+"""Offline RL with primitives (paper Sec. 3.2 / 5.1, Table 1): CQL+OPAL against BC, CQL and IQL.
+
+    python -m opal_jax offline --env antmaze-medium-diverse --method cql_opal --seeds 0,1,2,3
+
+Pipeline of one call (every phase trains all seeds in one vmapped jit through train/loop.py,
+checkpointed under --run-dir and resumed from there when the call is repeated):
+
+1. data: `--dataset PATH`, else generated in-process by the D4RL "diverse" recipe
+   (`envs/datagen.py`, deterministic given --data-seed), optionally saved with --save-dataset.
+2. (cql_opal*) primitives: `--primitives DIR` (a saved `Primitives`, or a pretraining run dir
+   with primitives/seed_<i>), else OPAL is pretrained here, one set of primitives per seed.
+3. (cql_opal*) relabel with each seed's encoder: D_hi = (s_0, z, sum gamma^t r_t, s_c, done),
+   D_lo = (tau, z); fine-tune each seed's primitive policy on its D_lo with latent BC.
+4. offline RL: CQL over z with discount gamma^c (cql_opal), or CQL / IQL / BC on raw actions.
+5. evaluation: `--eval-episodes` (100) episodes per seed under the D4RL protocol every
+   --eval-every updates and at the end, all seeds' episodes in one jit; hierarchical for
+   cql_opal (z every c steps from the task policy, the primitive policy in between).
+6. outputs: results/<env>/<tag>.json (per-seed curves and final success, config, command,
+   wall-clock, device), <tag>_curve.png (mean and spread over seeds) and <tag>_heatmap.png
+   (state visitation of the final policies, paper Fig. 3).
+
+Method names: cql_opal, cql_opal_c1 (the c = 1 ablation), cql, iql, bc. dim z is --latent-dim;
+the results file is tagged accordingly (e.g. cql_opal_z4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from experiments.configs.offline import METHODS, preset
+from opal_jax.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineConfig:
+    """Flags of `python -m opal_jax offline`. Fields left at None take the per-env/method preset
+    (experiments/configs/offline.py)."""
+
+    env: str = "pointmaze-umaze-diverse"
+    """dataset / env name, e.g. antmaze-medium-diverse."""
+    method: str = "cql_opal"
+    """cql_opal | cql_opal_c1 | cql | iql | bc."""
+    seeds: tuple[int, ...] = (0,)
+    """seeds, trained together in one vmapped jit."""
+    dataset: str | None = None
+    """dataset file; default: generate it in-process."""
+    num_transitions: int | None = None
+    """transitions to generate when no --dataset is given."""
+    data_seed: int = 0
+    """seed of the generated dataset (the same data for every method)."""
+    save_dataset: str | None = None
+    """write the generated dataset here (D4RL HDF5)."""
+    primitives: str | None = None
+    """saved Primitives dir, or a pretraining run dir with primitives/seed_<i>; default: pretrain."""
+    c: int | None = None
+    """primitive length (cql_opal_c1 forces 1)."""
+    latent_dim: int | None = None
+    """dim z."""
+    pretrain_updates: int | None = None
+    pretrain_batch: int | None = None
+    pretrain_hidden: int | None = None
+    pretrain_gru_layers: int | None = None
+    finetune_updates: int | None = None
+    """latent-BC updates of the primitive policy on D_lo (0: no fine-tuning)."""
+    finetune_batch: int | None = None
+    primitive_lr: float | None = None
+    z_mode: str | None = None
+    """'mean' or 'sample' latents for relabelling."""
+    z_bound: str | None = None
+    """'tanh': task policy tanh-bounded to [-z_scale, z_scale]; 'none': unbounded Gaussian."""
+    z_scale: float | None = None
+    """bound of z; default: the 99.9% quantile of |z| over D_hi, rounded up to 0.5."""
+    num_updates: int | None = None
+    """offline-RL updates per seed."""
+    batch_size: int | None = None
+    actor_hidden: tuple[int, ...] | None = None
+    critic_hidden: tuple[int, ...] | None = None
+    actor_lr: float | None = None
+    critic_lr: float | None = None
+    discount: float | None = None
+    """per env step; CQL+OPAL uses discount ** c per high-level step."""
+    reward_scale: float | None = None
+    reward_shift: float | None = None
+    """per-step reward shaping r' = scale * r + shift."""
+    cql_weight: float | None = None
+    target_gap: float | None = None
+    lagrange: bool | None = None
+    max_target_backup: bool | None = None
+    bc_steps: int | None = None
+    expectile: float | None = None
+    beta: float | None = None
+    eval_every: int | None = None
+    eval_episodes: int | None = None
+    eval_seed: int = 12345
+    """key of the evaluation episodes (the same goals for every method and seed)."""
+    log_every: int | None = None
+    run_dir: str | None = None
+    """checkpoints and logs (default runs/offline/<env>/<tag>)."""
+    results_dir: str = "results"
+    tag: str | None = None
+    """results file name; default: the method (+ _z<dim> when dim z != 8)."""
+    devices: int = 1
+    """accepted for `make offline`; this command runs on one device."""
+    progress: bool = True
+
+
+def _parse_bool(s: str) -> bool:
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
+
+
+def _int_tuple(s: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in str(s).replace(" ", "").split(",") if x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+
+
+def parse_args(argv: list[str]) -> OfflineConfig:
+    p = argparse.ArgumentParser(prog="python -m opal_jax offline", description=__doc__.split("\n\n")[0])
+    for f in dataclasses.fields(OfflineConfig):
+        flag = "--" + f.name.replace("_", "-")
+        t = str(f.type)
+        if "tuple" in t:
+            typ = _int_tuple
+        elif "bool" in t:
+            typ = _parse_bool
+        elif "int" in t:
+            typ = int
+        elif "float" in t:
+            typ = float
+        else:
+            typ = str
+        if f.name == "progress":
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            p.add_argument(flag, type=typ, default=f.default)
+    return OfflineConfig(**vars(p.parse_args(argv)))
+
+
+def resolve(cfg: OfflineConfig) -> OfflineConfig:
+    """Fill every None field from the preset; validate."""
+    if cfg.method not in METHODS:
+        raise ConfigError(f"--method {cfg.method!r}: choose one of {METHODS}")
+    pre = preset(cfg.env, cfg.method)
+    filled = {k: (pre[k] if v is None and k in pre else v) for k, v in dataclasses.asdict(cfg).items()}
+    if cfg.method == "cql_opal_c1":
+        filled["c"] = 1
+    filled["z_mode"] = filled["z_mode"] or "mean"
+    filled["z_bound"] = filled["z_bound"] or "tanh"
+    for k in ("lagrange", "max_target_backup"):
+        filled[k] = bool(filled[k]) if filled[k] is not None else False
+    filled = {k: (tuple(v) if isinstance(v, list) else v) for k, v in filled.items()}
+    out = OfflineConfig(**filled)
+    if not out.seeds:
+        raise ConfigError("--seeds is empty")
+    if len(set(out.seeds)) != len(out.seeds):
+        raise ConfigError(f"--seeds repeat: {out.seeds}")
+    if out.z_mode not in ("mean", "sample"):
+        raise ConfigError(f"--z-mode must be 'mean' or 'sample', got {out.z_mode!r}")
+    if out.z_bound not in ("tanh", "none"):
+        raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
+    for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
+        if getattr(out, k) is None or getattr(out, k) < 1:
+            raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")
+    return out
+
+
+def is_hierarchical(method: str) -> bool:
+    return method.startswith("cql_opal")
+
+
+def result_tag(cfg: OfflineConfig) -> str:
+    if cfg.tag:
+        return cfg.tag
+    tag = cfg.method
+    if is_hierarchical(cfg.method) and cfg.latent_dim != 8:
+        tag += f"_z{cfg.latent_dim}"
+    return tag
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
+# --------------------------------------------------------------------------- data and primitives
+
+def load_or_generate(cfg: OfflineConfig):
+    """-> (Dataset, metadata). Generated data are deterministic given --data-seed."""
+    if cfg.dataset:
+        from opal_jax.data.loaders import load_dataset
+
+        return load_dataset(cfg.dataset), {"dataset": cfg.dataset}
+    from opal_jax.envs.datagen import collect
+
+    ds, meta = collect(cfg.env, int(cfg.num_transitions), cfg.data_seed, progress=cfg.progress)
+    if cfg.save_dataset:
+        from opal_jax.data.writers import write_d4rl
+
+        write_d4rl(ds, cfg.save_dataset, metadata=meta)
+    meta = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in meta.items()}
+    return ds, meta
+
+
+def get_primitives(cfg: OfflineConfig, ds, run_dir: str) -> list:
+    """One Primitives per seed (or a single shared one when --primitives names one)."""
+    from opal_jax.primitives import Primitives
+
+    if cfg.primitives:
+        if os.path.exists(os.path.join(cfg.primitives, "config.json")):
+            prims = [Primitives.load(cfg.primitives)]
+        else:
+            prims = []
+            for s in cfg.seeds:
+                path = os.path.join(cfg.primitives, "primitives", f"seed_{s}")
+                if not os.path.exists(path):
+                    raise ConfigError(f"--primitives {cfg.primitives}: no saved primitives for seed {s} ({path})")
+                prims.append(Primitives.load(path))
+        for p in prims:
+            if p.config.c != cfg.c or p.config.latent_dim != cfg.latent_dim:
+                raise ConfigError(f"--primitives {cfg.primitives} have c={p.config.c}, dim z={p.config.latent_dim}; "
+                                  f"this run asks for c={cfg.c}, dim z={cfg.latent_dim}")
+        return prims
+    from opal_jax.train.pretrain import PretrainConfig, pretrain
+
+    pc = PretrainConfig(num_updates=int(cfg.pretrain_updates), batch_size=int(cfg.pretrain_batch),
+                        hidden=int(cfg.pretrain_hidden), gru_layers=int(cfg.pretrain_gru_layers),
+                        c=int(cfg.c), latent_dim=int(cfg.latent_dim), log_every=min(cfg.log_every, cfg.pretrain_updates),
+                        eval_every=0, checkpoint_every=max(cfg.pretrain_updates // 2, 1), plots=False,
+                        progress=cfg.progress)
+    out = pretrain(ds, pc, seeds=list(cfg.seeds), run_dir=os.path.join(run_dir, "pretrain"))
+    return out if isinstance(out, list) else [out]
+
+
+@struct.dataclass
+class StackedHighLevel:
+    """D_hi of several seeds' encoders: everything but z is shared (same windows)."""
+
+    observations: jax.Array  # (M, ds)
+    z: jax.Array  # (S, M, dz)
+    rewards: jax.Array  # (M,)
+    next_observations: jax.Array  # (M, ds)
+    dones: jax.Array  # (M,)
+    discount_sum: jax.Array  # (M,)
+
+
+@struct.dataclass
+class StackedLowLevel:
+    observations: jax.Array  # (N, ds)
+    actions: jax.Array  # (N, da)
+    index: jax.Array  # (M, c)
+    mask: jax.Array  # (M, c)
+    z: jax.Array  # (S, M, dz)
+
+
+@struct.dataclass
+class RunState:
+    """A learner plus which row of stacked per-seed data it trains on."""
+
+    data_index: jax.Array
+    learner: Any
+
+
+def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLevel, StackedLowLevel, float]:
+    from opal_jax.data.relabel import relabel
+
+    his, los = [], []
+    for i, p in enumerate(prims):
+        d_hi, d_lo = relabel(p, ds, cfg.c, cfg.discount, cfg.z_mode, jax.random.fold_in(key, i))
+        his.append(d_hi)
+        los.append(d_lo)
+    z = np.stack([h.actions for h in his])
+    if cfg.z_scale is not None:
+        z_scale = float(cfg.z_scale)
+    else:
+        z_scale = max(0.5, math.ceil(2 * float(np.quantile(np.abs(z), 0.999))) / 2)
+    h = his[0]
+    hi = StackedHighLevel(jnp.asarray(h.observations), jnp.asarray(z), jnp.asarray(h.rewards),
+                          jnp.asarray(h.next_observations), jnp.asarray(h.dones), jnp.asarray(h.discount_sum))
+    lo0 = los[0]
+    lo = StackedLowLevel(jnp.asarray(lo0.observations), jnp.asarray(lo0.actions), jnp.asarray(lo0.index),
+                         jnp.asarray(lo0.mask), jnp.asarray(z))
+    return hi, lo, z_scale
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+
+def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_dir: str, seeds):
+    """Latent BC of every seed's primitive policy on its D_lo, all seeds in one vmapped jit."""
+    from opal_jax.agents import bc, opal
+    from opal_jax.train.loop import TrainConfig, train
+
+    pcfg = prims[0].config
+    decoders = _stack([p.params["decoder"] for p in prims])
+    n, S = len(seeds), len(prims)
+    if S != n:  # one shared set of primitives: every seed starts from (and may tune) a copy
+        decoders = jax.tree.map(lambda x: jnp.repeat(x, n, 0), decoders)
+    if not cfg.finetune_updates:
+        return decoders
+    log_prob = lambda dec, o, z, a: opal.action_log_prob({"decoder": dec}, pcfg, o, z, a)
+    B = int(cfg.finetune_batch)
+
+    def step_fn(state: RunState, data: StackedLowLevel, key):
+        pick = jax.random.randint(key, (B,), 0, data.index.shape[0])
+        idx = data.index[pick]
+        batch = (data.observations[idx], data.actions[idx], data.mask[pick], data.z[state.data_index, pick])
+        learner, metrics = bc.latent_update(state.learner, batch, log_prob)
+        return state.replace(learner=learner), metrics
+
+    learners = jax.vmap(lambda d: bc.init_latent(d, cfg.primitive_lr))(decoders)
+    state = RunState(data_index=jnp.arange(n, dtype=jnp.int32) % S, learner=learners)
+    tc = TrainConfig(num_steps=int(cfg.finetune_updates), log_every=min(cfg.log_every, cfg.finetune_updates),
+                     checkpoint_every=0, progress=cfg.progress, desc="finetune primitives")
+    res = train(None, step_fn, lo, tc, seeds, state=state, run_dir=os.path.join(run_dir, "finetune"))
+    return res.state.learner.params
+
+
+# --------------------------------------------------------------------------- learners
+
+def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: bool, z_scale: float = 1.0):
+    """-> (init_fn(key), update_fn(state, batch, key), actor_params(state), act(actor_params, obs)),
+    and the learner's static config, for the chosen method."""
+    from opal_jax.agents import bc, cql, iql
+
+    if cfg.method in ("cql", "cql_opal", "cql_opal_c1"):
+        squash = (not latent) or cfg.z_bound == "tanh"
+        lcfg = cql.CQLConfig(obs_dim=obs_dim, action_dim=action_dim, actor_hidden=tuple(cfg.actor_hidden),
+                             critic_hidden=tuple(cfg.critic_hidden), squash=squash,
+                             action_scale=float(z_scale if latent else 1.0), batch_size=int(cfg.batch_size),
+                             lagrange=bool(cfg.lagrange), max_target_backup=bool(cfg.max_target_backup),
+                             bc_steps=int(cfg.bc_steps or 0))
+        hp = cql.CQLHparams(actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
+                            discount=cfg.discount ** (cfg.c if latent else 1), cql_weight=cfg.cql_weight,
+                            target_gap=cfg.target_gap, reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
+        actor, _ = cql.networks(lcfg)
+        return (lambda key: cql.init(key, lcfg, hp), lambda s, b, k: cql.update(s, b, k, lcfg),
+                lambda s: s.actor_params, lambda p, o: actor.apply(p, o).mode(), lcfg, hp)
+    if cfg.method == "iql":
+        lcfg = iql.IQLConfig(obs_dim=obs_dim, action_dim=action_dim, actor_hidden=tuple(cfg.actor_hidden),
+                             critic_hidden=tuple(cfg.critic_hidden), batch_size=int(cfg.batch_size),
+                             actor_decay_steps=int(cfg.num_updates))
+        hp = iql.IQLHparams(actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, value_lr=cfg.critic_lr,
+                            discount=cfg.discount, expectile=cfg.expectile, beta=cfg.beta,
+                            reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
+        actor, _, _ = iql.networks(lcfg)
+        return (lambda key: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
+                lambda s: s.actor_params, lambda p, o: jnp.clip(actor.apply(p, o).mode(), -1.0, 1.0), lcfg, hp)
+    if cfg.method == "bc":
+        lcfg = bc.BCConfig(obs_dim=obs_dim, action_dim=action_dim, hidden=tuple(cfg.actor_hidden),
+                           batch_size=int(cfg.batch_size))
+        hp = bc.BCHparams(lr=cfg.actor_lr)
+        net = bc.policy_net(lcfg)
+        return (lambda key: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
+                lambda s: s.params, lambda p, o: net.apply(p, o).mode(), lcfg, hp)
+    raise ConfigError(f"unknown method {cfg.method!r}")
+
+
+def stacked_step_fn(update_fn, batch_size: int):
+    """step_fn over per-seed stacked D_hi: sample rows, take this run's z, update."""
+    from opal_jax.data.relabel import Transitions
+
+    def step_fn(state: RunState, data: StackedHighLevel, key):
+        k_batch, k_update = jax.random.split(key)
+        idx = jax.random.randint(k_batch, (batch_size,), 0, data.observations.shape[0])
+        batch = Transitions(observations=data.observations[idx], actions=data.z[state.data_index, idx],
+                            rewards=data.rewards[idx], next_observations=data.next_observations[idx],
+                            dones=data.dones[idx], discount_sum=data.discount_sum[idx])
+        learner, metrics = update_fn(state.learner, batch, k_update)
+        return state.replace(learner=learner), metrics
+
+    return step_fn
+
+
+def flat_step_fn(update_fn, batch_size: int):
+    from opal_jax.data.relabel import sample_transitions
+
+    def step_fn(state: RunState, data, key):
+        k_batch, k_update = jax.random.split(key)
+        learner, metrics = update_fn(state.learner, sample_transitions(data, k_batch, batch_size), k_update)
+        return state.replace(learner=learner), metrics
+
+    return step_fn
+
+
+# --------------------------------------------------------------------------- evaluation
+
+def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
+    """-> evaluate(params_stacked, key) -> dict of (S, ...) arrays; one jit over all seeds.
+    params_stacked = actor params (flat) or HierarchicalParams(task, primitive) (cql_opal)."""
+    from opal_jax.envs import eval as ev
+    from opal_jax.envs.registry import make_env, parse_name
+
+    env = make_env(parse_name(cfg.env).env_name)
+    E = int(cfg.eval_episodes)
+    if prim_config is not None:
+        from opal_jax.agents import opal
+        from opal_jax.envs.hierarchical import hierarchical_policy
+
+        # the primitive policy acts with its mode: the stochasticity of the task policy is in z
+        decode = lambda p, o, z, k: opal.primitive_action({"decoder": p}, prim_config, o, z, None)
+        policy = hierarchical_policy(lambda p, o, k: act(p, o), decode, prim_config.c)
+        run = ev.make_evaluator(env, policy, E, init_carry=policy.init(prim_config.latent_dim), num_trajectories=E)
+    else:
+        run = ev.make_evaluator(env, lambda p, o, k: act(p, o), E, num_trajectories=E)
+    return jax.jit(jax.vmap(run, in_axes=(0, None))), env
+
+
+# --------------------------------------------------------------------------- plots
+
+def plot_curves(path: str, steps, success, title: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    y = 100 * np.asarray(success, float)  # (S, T)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for row in y:
+        ax.plot(steps, row, lw=0.6, alpha=0.4, color="C0")
+    m, s = y.mean(0), y.std(0)
+    ax.plot(steps, m, color="C0", lw=2, label=f"mean of {y.shape[0]} seeds")
+    ax.fill_between(steps, m - s, m + s, color="C0", alpha=0.2, label="+- std")
+    ax.set_xlabel("updates")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-2, 102)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_heatmap(path: str, maze_name: str, xy, steps, title: str) -> str:
+    """Log state-visitation counts of every evaluation episode (until it ended) of every seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from opal_jax.envs import maps
+    from opal_jax.envs.plots import draw_walls
+
+    maze = maps.get_maze(maze_name)
+    xy = np.asarray(xy).reshape((-1,) + np.asarray(xy).shape[-2:])  # (S*E, T+1, 2)
+    steps = np.asarray(steps).reshape(-1)
+    keep = np.arange(xy.shape[1])[None, :] <= steps[:, None]
+    pts = xy[keep]
+    xmin, xmax, ymin, ymax = maze.extent
+    bins = (max(int((xmax - xmin) * 4), 8), max(int((ymax - ymin) * 4), 8))
+    hist, xe, ye = np.histogram2d(pts[:, 0], pts[:, 1], bins=bins, range=[[xmin, xmax], [ymin, ymax]])
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.imshow(np.log1p(hist.T), origin="lower", extent=(xmin, xmax, ymin, ymax), cmap="magma", zorder=1)
+    draw_walls(ax, maze)
+    ax.plot(*maze.eval_goal_xy, "*", ms=14, color="gold", mec="k", zorder=5)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- main
+
+def run(cfg: OfflineConfig, argv: list[str] | None = None) -> dict:
+    """The whole pipeline for one (env, method); returns the results payload (also written)."""
+    from opal_jax.data.relabel import flat_transitions, to_device
+    from opal_jax.envs.registry import parse_name
+    from opal_jax.train.loop import TrainConfig, train
+
+    cfg = resolve(cfg)
+    spec = parse_name(cfg.env)
+    tag = result_tag(cfg)
+    run_dir = cfg.run_dir or os.path.join("runs", "offline", spec.dataset_name, tag)
+    os.makedirs(run_dir, exist_ok=True)
+    if cfg.devices != 1:
+        print(f"[offline] --devices {cfg.devices}: this command runs on one device", file=sys.stderr)
+    seeds = list(cfg.seeds)
+    n = len(seeds)
+    t_start = time.time()
+    timings = {}
+
+    t0 = time.time()
+    ds, data_meta = load_or_generate(cfg)
+    timings["data_s"] = time.time() - t0
+    print(f"[offline] data: {len(ds)} transitions, {ds.num_episodes} episodes, "
+          f"{int(ds.rewards.sum())} reward steps ({timings['data_s']:.0f} s)")
+
+    latent = is_hierarchical(cfg.method)
+    extra: dict[str, Any] = {}
+    if latent:
+        t0 = time.time()
+        prims = get_primitives(cfg, ds, run_dir)
+        timings["pretrain_s"] = time.time() - t0
+        t0 = time.time()
+        hi, lo, z_scale = relabel_all(prims, ds, cfg, jax.random.PRNGKey(cfg.data_seed + 7))
+        timings["relabel_s"] = time.time() - t0
+        print(f"[offline] D_hi: {hi.observations.shape[0]} windows of c={cfg.c}, z_scale={z_scale}, "
+              f"{int(np.sum(np.asarray(hi.dones)))} end at a terminal ({timings['relabel_s']:.0f} s)")
+        t0 = time.time()
+        decoders = finetune_decoders(prims, lo, cfg, run_dir, seeds)
+        timings["finetune_s"] = time.time() - t0
+        del lo
+        init_one, update_fn, actor_of, act, lcfg, hp = build_learner(
+            cfg, ds.obs_dim, cfg.latent_dim, latent=True, z_scale=z_scale)
+        data = hi
+        step_fn = stacked_step_fn(update_fn, int(cfg.batch_size))
+        S = hi.z.shape[0]
+        evaluate, env = make_evaluator(cfg, act, prim_config=prims[0].config)
+        from opal_jax.envs.hierarchical import HierarchicalParams
+
+        eval_params = lambda state: HierarchicalParams(task=actor_of(state.learner), primitive=decoders)
+        extra.update(z_scale=z_scale, num_windows=int(hi.observations.shape[0]),
+                     high_level_discount=float(cfg.discount ** cfg.c),
+                     primitives=cfg.primitives or os.path.join(run_dir, "pretrain"),
+                     primitive_config=dataclasses.asdict(prims[0].config))
+    else:
+        data = to_device(flat_transitions(ds))
+        init_one, update_fn, actor_of, act, lcfg, hp = build_learner(cfg, ds.obs_dim, ds.action_dim, latent=False)
+        step_fn = flat_step_fn(update_fn, int(cfg.batch_size))
+        S = 1
+        evaluate, env = make_evaluator(cfg, act)
+        eval_params = lambda state: actor_of(state.learner)
+        extra.update(num_transitions_used=int(data.observations.shape[0]))
+
+    def init_fn(key, data_index):
+        return RunState(data_index=data_index, learner=init_one(key))
+
+    eval_log: dict[int, dict] = {}
+    eval_seconds: list[float] = []
+    eval_key = jax.random.PRNGKey(cfg.eval_seed)
+
+    def eval_fn(state, step):
+        t = time.time()
+        out = jax.device_get(evaluate(eval_params(state), jax.random.fold_in(eval_key, 0)))
+        eval_log[int(step)] = out
+        eval_seconds.append(time.time() - t)
+        return {"success": np.asarray(out["success"], float).mean(-1),
+                "final_distance": np.asarray(out["final_distance"]).mean(-1)}
+
+    tc = TrainConfig(num_steps=int(cfg.num_updates), log_every=min(int(cfg.log_every), int(cfg.num_updates)),
+                     checkpoint_every=int(cfg.eval_every), eval_every=int(cfg.eval_every),
+                     progress=cfg.progress, desc=f"{cfg.method}")
+    t0 = time.time()
+    res = train(init_fn, step_fn, data, tc, seeds, hparams=jnp.arange(n, dtype=jnp.int32) % S,
+                run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn)
+    timings["offline_rl_s"] = time.time() - t0
+    timings["eval_s_each"] = eval_seconds
+    timings["updates_per_s_per_seed"] = res.steps_per_second
+
+    steps_eval = sorted(k for k in eval_log)
+    curves = {"step": steps_eval,
+              "success": [[float(np.mean(eval_log[s]["success"][i])) for s in steps_eval] for i in range(n)]}
+    final = eval_log[steps_eval[-1]]
+    final_success = [float(np.mean(final["success"][i])) for i in range(n)]
+    wall = time.time() - t_start
+
+    results_dir = os.path.join(cfg.results_dir, spec.dataset_name)
+    os.makedirs(results_dir, exist_ok=True)
+    title = f"{spec.dataset_name} {tag}: {100 * np.mean(final_success):.1f} +- {100 * np.std(final_success):.1f}%"
+    curve_png = plot_curves(os.path.join(results_dir, f"{tag}_curve.png"), steps_eval, curves["success"], title)
+    heat_png = plot_heatmap(os.path.join(results_dir, f"{tag}_heatmap.png"), spec.maze, final["xy"],
+                            final["steps"], title)
+    steps_to_success = [float(np.mean(final["steps"][i][final["success"][i] > 0])) if np.any(final["success"][i] > 0)
+                        else None for i in range(n)]
+    payload = {
+        "env": spec.dataset_name, "method": cfg.method, "tag": tag, "seeds": seeds,
+        "final_success": final_success,
+        "final_success_mean": float(np.mean(final_success)), "final_success_std": float(np.std(final_success)),
+        "mean_steps_to_success": steps_to_success,
+        "curves": curves,
+        "config": dataclasses.asdict(cfg),
+        "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(lcfg).items()},
+        "learner_hparams": {k: float(v) for k, v in dataclasses.asdict(hp).items()},
+        "reward_shaping": f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" if cfg.method != "bc" else None,
+        "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
+        "wall_clock_s": wall, "timings": timings, "device": device_name(),
+        "data": data_meta, "eval_episodes": int(cfg.eval_episodes), "plots": [curve_png, heat_png],
+        "run_dir": run_dir, "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        **extra,
+    }
+    path = os.path.join(results_dir, f"{tag}.json")
+    with open(path, "w") as f:
+        json.dump(payload, f, indent=1, default=_json_default)
+    print(f"[offline] {spec.dataset_name} {tag}: success {100 * np.mean(final_success):.1f} +- "
+          f"{100 * np.std(final_success):.1f}% over seeds {seeds} ({wall:.0f} s on {device_name()}) -> {path}")
+    return payload
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if hasattr(o, "tolist"):
+        return np.asarray(o).tolist()
+    return str(o)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        cfg = parse_args(argv)
+        run(cfg, argv)
+    except ConfigError as e:
+        print(f"offline: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
