@@ -1,0 +1,141 @@
+"""`python -m opal_jax table`: every results/<env>/<method>.json into markdown tables.
+
+The offline-RL table follows the paper's Table 1 layout (one row per environment, one column
+per method, success rate in % as mean +- std over seeds, seed count in brackets when it is not
+4), followed by the paper's own numbers for reference. Results of other experiments (few-shot
+imitation, online RL, ablations with their own tags) go into a second table, one row per
+(environment, method).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+
+import numpy as np
+
+# column order of the offline table: paper order, then the modern baseline and the ablations
+OFFLINE_COLUMNS = [("bc", "BC"), ("iql", "IQL"), ("cql", "CQL"), ("cql_opal", "CQL+OPAL"),
+                   ("cql_opal_c1", "CQL+OPAL (c=1)"), ("cql_opal_z4", "CQL+OPAL (dim z=4)"),
+                   ("cql_opal_z16", "CQL+OPAL (dim z=16)")]
+PAPER = {  # Table 1 (success %, 4 seeds), Table 5 ablations
+    "antmaze-medium-diverse": {"bc": 0.0, "cql": 53.7, "cql_opal": 81.1, "cql_opal_c1": 55.3,
+                               "cql_opal_z4": 68.7, "cql_opal_z16": 81.3},
+    "antmaze-large-diverse": {"bc": 0.0, "cql": 14.9, "cql_opal": 70.3},
+}
+
+
+def load_results(results_dir: str) -> list[dict]:
+    rows = []
+    for path in sorted(glob.glob(os.path.join(results_dir, "*", "*.json"))):
+        try:
+            with open(path) as f:
+                r = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            print(f"table: skipping {path}: {e}", file=sys.stderr)
+            continue
+        if "final_success" not in r:
+            continue
+        r.setdefault("env", os.path.basename(os.path.dirname(path)))
+        r["tag"] = r.get("tag") or os.path.splitext(os.path.basename(path))[0]
+        r["_path"] = path
+        rows.append(r)
+    return rows
+
+
+def cell(success: list[float]) -> str:
+    s = 100 * np.asarray(success, float)
+    txt = f"{s.mean():.1f} +- {s.std():.1f}"
+    return txt if s.size == 4 else f"{txt} ({s.size})"
+
+
+def offline_table(rows: list[dict]) -> str:
+    by_env: dict[str, dict[str, dict]] = {}
+    for r in rows:
+        by_env.setdefault(r["env"], {})[r["tag"]] = r
+    known = {k for k, _ in OFFLINE_COLUMNS}
+    envs = sorted(e for e, m in by_env.items() if known & set(m))
+    if not envs:
+        return ""
+    cols = [(k, name) for k, name in OFFLINE_COLUMNS if any(k in by_env[e] for e in envs)]
+    lines = ["| Environment | " + " | ".join(name for _, name in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    for e in envs:
+        lines.append(f"| {e} | " + " | ".join(cell(by_env[e][k]["final_success"]) if k in by_env[e] else "-"
+                                           for k, _ in cols) + " |")
+    paper_envs = [e for e in envs if e in PAPER]
+    if paper_envs:
+        for e in paper_envs:
+            lines.append(f"| {e} (paper) | " + " | ".join(
+                f"{PAPER[e][k]:.1f}" if k in PAPER[e] else "-" for k, _ in cols) + " |")
+    lines.append("")
+    lines.append("Success rate (%), mean +- std over seeds (number of seeds in brackets when not 4), "
+                 f"{_episodes(rows)} evaluation episodes per seed.")
+    return "\n".join(lines)
+
+
+def _episodes(rows) -> str:
+    eps = sorted({int(r.get("eval_episodes", r.get("num_episodes", 0)) or 0) for r in rows} - {0})
+    return "/".join(str(e) for e in eps) if eps else "?"
+
+
+def other_table(rows: list[dict]) -> str:
+    known = {k for k, _ in OFFLINE_COLUMNS}
+    other = [r for r in rows if r["tag"] not in known]
+    if not other:
+        return ""
+    lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
+    for r in sorted(other, key=lambda r: (r["env"], r["tag"])):
+        wall = r.get("wall_clock_s")
+        lines.append(f"| {r['env']} | {r['tag']} | {cell(r['final_success'])} | {len(r['final_success'])} | "
+                     f"{r.get('device', '?')} | {wall:.0f} |" if wall is not None else
+                     f"| {r['env']} | {r['tag']} | {cell(r['final_success'])} | {len(r['final_success'])} | "
+                     f"{r.get('device', '?')} | - |")
+    return "\n".join(lines)
+
+
+def details(rows: list[dict]) -> str:
+    lines = ["| Environment | Method | Device | Wall-clock (s) | Command |", "|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["env"], r["tag"])):
+        wall = r.get("wall_clock_s")
+        lines.append(f"| {r['env']} | {r['tag']} | {r.get('device', '?')} | "
+                     f"{'-' if wall is None else f'{wall:.0f}'} | `{r.get('command', '')}` |")
+    return "\n".join(lines)
+
+
+def render(results_dir: str = "results", with_details: bool = True) -> str:
+    rows = load_results(results_dir)
+    if not rows:
+        return f"(no results under {results_dir}/<env>/<method>.json yet)"
+    parts = []
+    off = offline_table(rows)
+    if off:
+        parts += ["### Offline RL (paper Table 1 layout)", "", off]
+    oth = other_table(rows)
+    if oth:
+        parts += ["", "### Other experiments", "", oth]
+    if with_details:
+        parts += ["", "### Runs", "", details(rows)]
+    return "\n".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m opal_jax table", description=__doc__.split("\n\n")[0])
+    p.add_argument("--results-dir", default="results")
+    p.add_argument("--out", default=None, help="also write the markdown here")
+    p.add_argument("--no-details", action="store_true", help="omit the per-run device/command table")
+    args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+    text = render(args.results_dir, with_details=not args.no_details)
+    print(text)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
