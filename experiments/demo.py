@@ -1,0 +1,69 @@
+"""`python -m opal_jax demo` (`make demo`): the whole OPAL pipeline on the CPU default.
+
+1. generate a PointMaze umaze "diverse" dataset (D4RL recipe, MJX; cached under data/),
+2. CQL+OPAL: pretrain OPAL, relabel, fine-tune the primitive policy, CQL over latents,
+3. flat CQL on the same data,
+4. evaluate both under the D4RL protocol (100 episodes per seed) and print the table.
+
+Every phase shows a progress bar; settings are the `pointmaze` presets of
+experiments/configs/offline.py (small networks, a few thousand updates), sized to finish in a
+few minutes on 2 CPU cores. `--quick` shrinks everything further (a smoke run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m opal_jax demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="pointmaze-umaze-diverse")
+    p.add_argument("--seeds", default="0,1")
+    p.add_argument("--num-transitions", type=int, default=None, help="default: the preset (30000)")
+    p.add_argument("--dataset", default=None, help="use this file instead of generating/caching one")
+    p.add_argument("--results-dir", default="results")
+    p.add_argument("--run-dir", default=os.path.join("runs", "demo"))
+    p.add_argument("--methods", default="cql_opal,cql")
+    p.add_argument("--quick", action="store_true", help="tiny step counts (a smoke run, not a result)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+
+    from experiments import offline, table
+    from experiments.configs.offline import preset
+    from opal_jax.envs.registry import parse_name
+
+    t0 = time.time()
+    spec = parse_name(args.env)
+    n = args.num_transitions or preset(args.env, "cql")["num_transitions"]
+    if args.quick:
+        n = args.num_transitions or 4000
+    dataset = args.dataset or os.path.join("data", f"{spec.dataset_name}-{n}.hdf5")
+    if not os.path.exists(dataset):
+        from opal_jax.data.writers import write_d4rl
+        from opal_jax.envs.datagen import collect
+
+        print(f"[demo] generating {n} transitions of {spec.dataset_name} -> {dataset}")
+        ds, meta = collect(args.env, n, 0, progress=not args.no_progress)
+        os.makedirs(os.path.dirname(os.path.abspath(dataset)), exist_ok=True)
+        write_d4rl(ds, dataset, metadata=meta)
+
+    quick = ["--pretrain-updates", "100", "--finetune-updates", "50", "--num-updates", "100",
+             "--eval-every", "100", "--eval-episodes", "10", "--log-every", "50", "--c", "5"] if args.quick else []
+    for method in args.methods.split(","):
+        argv_m = ["--env", args.env, "--method", method, "--seeds", args.seeds, "--dataset", dataset,
+                  "--results-dir", args.results_dir, "--run-dir", os.path.join(args.run_dir, method), *quick]
+        if args.no_progress:
+            argv_m.append("--no-progress")
+        print(f"[demo] python -m opal_jax offline {' '.join(argv_m)}")
+        offline.run(offline.parse_args(argv_m), argv_m)
+    print()
+    print(table.render(args.results_dir, with_details=False))
+    print(f"\n[demo] done in {time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""`python -m opal_jax offline` and `table`: flag resolution, and CLI smoke runs as a user types them."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import offline, table
+from opal_jax.errors import ConfigError
+
+
+def test_presets_fill_unset_flags_and_user_flags_win():
+    cfg = offline.resolve(offline.parse_args(["--env", "antmaze-medium-diverse", "--method", "cql_opal",
+                                              "--seeds", "0,1,2,3", "--num-updates", "7"]))
+    assert cfg.seeds == (0, 1, 2, 3) and cfg.num_updates == 7
+    # the paper's settings for CQL+OPAL on antmaze
+    assert (cfg.c, cfg.latent_dim, cfg.pretrain_hidden, cfg.pretrain_gru_layers) == (10, 8, 200, 4)
+    assert (cfg.actor_lr, cfg.critic_lr, cfg.primitive_lr, cfg.target_gap, cfg.lagrange) == (3e-5, 3e-4, 3e-4, 5.0, True)
+    c1 = offline.resolve(offline.parse_args(["--env", "antmaze-medium-diverse", "--method", "cql_opal_c1"]))
+    assert c1.c == 1
+    z4 = offline.resolve(offline.parse_args(["--method", "cql_opal", "--latent-dim", "4"]))
+    assert offline.result_tag(z4) == "cql_opal_z4"
+    iql = offline.resolve(offline.parse_args(["--env", "antmaze-large-diverse", "--method", "iql"]))
+    assert (iql.expectile, iql.beta, iql.reward_shift) == (0.9, 10.0, -1.0)
+
+
+@pytest.mark.parametrize("argv", [["--method", "sac"], ["--seeds", "1,1"], ["--z-mode", "median"],
+                                  ["--num-updates", "0"]])
+def test_bad_flags_raise_config_error(argv):
+    with pytest.raises(ConfigError):
+        offline.resolve(offline.parse_args(argv))
+
+
+def test_main_reports_bad_flags_with_exit_code_2(capsys):
+    assert offline.main(["--method", "nope"]) == 2
+    assert "choose one of" in capsys.readouterr().err
+
+
+def _tiny_pointmaze_dataset(path):
+    """A few short random-walk episodes in PointMaze's layout (obs xy+vel, 2-d actions)."""
+    from opal_jax.data.dataset import Dataset
+    from opal_jax.data.writers import write_d4rl
+
+    rng = np.random.default_rng(0)
+    eps = []
+    for e in range(6):
+        T = 40
+        a = np.clip(rng.normal(0, 0.5, (T, 2)), -1, 1).astype(np.float32)
+        xy = np.array([0.0, 0.0]) + np.cumsum(0.1 * a, 0)
+        obs = np.concatenate([xy, a], 1).astype(np.float32)
+        r = np.zeros(T, np.float32)
+        term = np.zeros(T, bool)
+        if e % 2 == 0:
+            r[-1], term[-1] = 1.0, True
+        eps.append({"observations": obs, "actions": a, "rewards": r, "terminals": term,
+                    "timeouts": ~term & (np.arange(T) == T - 1)})
+    write_d4rl(Dataset.from_episodes(eps), path)
+    return path
+
+
+TINY = ["--num-updates", "20", "--eval-every", "10", "--eval-episodes", "3", "--log-every", "10",
+        "--batch-size", "16", "--actor-hidden", "16", "--critic-hidden", "16", "--no-progress"]
+
+
+@pytest.mark.slow
+def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
+    from opal_jax.cli import main as cli
+
+    data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
+    res = str(tmp_path / "results")
+    common = ["--env", "pointmaze-umaze-diverse", "--dataset", data, "--results-dir", res, *TINY]
+    assert cli(["offline", "--method", "cql_opal", "--seeds", "0,1", "--c", "4", "--latent-dim", "2",
+                "--pretrain-updates", "10", "--pretrain-batch", "8", "--pretrain-hidden", "8",
+                "--finetune-updates", "10", "--run-dir", str(tmp_path / "run_opal"), *common]) == 0
+    assert cli(["offline", "--method", "bc", "--seeds", "0", "--run-dir", str(tmp_path / "run_bc"), *common]) == 0
+
+    out = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "cql_opal_z2.json")))
+    assert out["seeds"] == [0, 1] and len(out["final_success"]) == 2
+    assert out["curves"]["step"] == [10, 20] and np.shape(out["curves"]["success"]) == (2, 2)
+    assert out["high_level_discount"] == pytest.approx(0.99 ** 4)
+    assert all(os.path.exists(p) for p in out["plots"])
+    assert out["command"].startswith("python -m opal_jax offline")
+
+    # a repeated call resumes from the finished checkpoint instead of retraining
+    assert cli(["offline", "--method", "bc", "--seeds", "0", "--run-dir", str(tmp_path / "run_bc"), *common]) == 0
+
+    md = table.render(res)
+    assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
