@@ -1,0 +1,122 @@
+"""Environment speed: MJX env steps/s at several batch sizes next to CPU MuJoCo (one thread) on
+the same model. `python -m benchmarks.envs_bench [--quick] [--envs pointmaze-medium ...]`, or via
+`python -m opal_jax bench --only envs`.
+
+MJX: one jit of `lax.scan` over `steps` env steps of `VmapWrapper(env)` with uniform random
+actions (the ball/ant keeps hitting walls, so contacts are exercised), started from random free
+cells; called once to compile, then `reps` times; the median call gives batch * steps / t.
+CPU MuJoCo: a Python loop of `mj_step` (n_frames per env step, with the env's own per-substep
+velocity clip for PointMaze) on `env.mj_model`, the same model MJX runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":")
+
+
+def bench_mjx(env, batch: int, steps: int, reps: int = 3) -> float:
+    from opal_jax.envs.core import VmapWrapper
+
+    venv = VmapWrapper(env)
+    low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+
+    def roll(state, key):
+        def f(s, k):
+            a = jax.random.uniform(k, (batch, env.action_size), minval=low, maxval=high)
+            return venv.step(s, a), None
+
+        return jax.lax.scan(f, state, jax.random.split(key, steps))[0]
+
+    state = jax.jit(venv.reset)(jax.random.split(jax.random.PRNGKey(0), batch))
+    run = jax.jit(roll)
+    state = jax.block_until_ready(run(state, jax.random.PRNGKey(1)))  # compile + warm up
+    times = []
+    for r in range(reps):
+        t = time.perf_counter()
+        state = jax.block_until_ready(run(state, jax.random.PRNGKey(2 + r)))
+        times.append(time.perf_counter() - t)
+    return batch * steps / statistics.median(times)
+
+
+def bench_cpu_mujoco(env, steps: int) -> float:
+    import mujoco
+
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    start = env.maze.cell_to_xy(env.maze.free_cells[len(env.maze.free_cells) // 2])
+    qpos, qvel = jax.device_get(env.init_qpos_qvel(jax.random.PRNGKey(0), jnp.asarray(start)))
+    d.qpos[:], d.qvel[:] = np.asarray(qpos), np.asarray(qvel)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(env.action_low, env.action_high, size=(steps, env.action_size))
+    clip = getattr(sys.modules.get(type(env).__module__), "MAX_SPEED", None)
+    t = time.perf_counter()
+    for a in actions:
+        for _ in range(env.n_frames):
+            if clip is not None:
+                np.clip(d.qvel, -clip, clip, out=d.qvel)
+            d.ctrl[:] = a
+            mujoco.mj_step(m, d)
+    return steps / (time.perf_counter() - t)
+
+
+def run(quick: bool = False, envs: list[str] | None = None) -> list[dict]:
+    """Rows {what, env, batch, steps_per_s, device, steps_timed}."""
+    from opal_jax.envs.registry import make_env
+
+    if envs is None:
+        envs = ["pointmaze-medium"]
+        try:  # the ant is someone else's file; benchmark it when it is there
+            from opal_jax.envs import antmaze  # noqa: F401
+
+            if hasattr(antmaze, "AntMaze"):
+                envs.append("antmaze-medium")
+        except ImportError:
+            pass
+    batches = (1, 256) if quick else (1, 256, 4096)
+    rows = []
+    for name in envs:
+        env = make_env(name, terminate_on_success=False, start="random")
+        cpu_steps = 500 if quick else 5000
+        rows.append({"what": f"mujoco_cpu_1thread/{name}", "env": name, "batch": 1,
+                     "steps_per_s": bench_cpu_mujoco(env, cpu_steps), "device": "cpu:mujoco",
+                     "steps_timed": cpu_steps})
+        print(json.dumps(rows[-1]), flush=True)
+        for b in batches:
+            steps = (20 if b >= 256 else 50) if quick else (100 if b <= 256 else 50)
+            rows.append({"what": f"mjx/{name}", "env": name, "batch": b,
+                         "steps_per_s": bench_mjx(env, b, steps, reps=2 if quick else 3), "device": _device(),
+                         "steps_timed": b * steps})
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--envs", nargs="*", default=None)
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = p.parse_args(argv)
+    rows = run(args.quick, args.envs)
+    for r in rows:
+        print(f"{r['what']:<36} batch {r['batch']:>5}  {r['steps_per_s']:>12,.0f} env steps/s  {r['device']}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
