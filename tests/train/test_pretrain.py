@@ -1,0 +1,86 @@
+"""`pretrain` end to end on a tiny file, as a user types it: CLI run, outputs, resume,
+Primitives save/load, and the Python API."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from opal_jax import primitives as P
+from opal_jax.data import Dataset, all_windows
+from opal_jax.errors import CheckpointError, ConfigError
+from opal_jax.train import pretrain as pt
+from opal_jax.train.logging import read_csv
+
+TINY = ["--c", "3", "--hidden", "16", "--latent-dim", "4", "--batch-size", "8", "--log-every", "5",
+        "--eval-every", "5", "--checkpoint-every", "5", "--no-progress"]
+
+
+def _write_npz(path, n_ep=8, length=10, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = np.cumsum(rng.normal(size=(n_ep * length, 3)), 0).astype(np.float32)
+    act = np.clip(rng.normal(scale=0.6, size=(n_ep * length, 2)), -1, 1).astype(np.float32)
+    timeouts = np.zeros(n_ep * length, bool)
+    timeouts[length - 1::length] = True
+    np.savez(path, observations=obs, actions=act, rewards=np.zeros(len(obs), np.float32),
+             terminals=np.zeros(len(obs), bool), timeouts=timeouts)
+    return path
+
+
+def test_cli_writes_primitives_logs_plots_and_resumes(tmp_path, capsys):
+    data = _write_npz(str(tmp_path / "tiny.npz"))
+    run = str(tmp_path / "run")
+    assert pt.main(["--dataset", data, "--seeds", "0,1", "--num-updates", "10", "--run-dir", run] + TINY) == 0
+    out = capsys.readouterr().out
+    assert "seed 0: primitives saved to" in out and "seed 1:" in out
+    for name in ("summary.json", "opal_config.json", "pretrain.csv", "pretrain_eval.csv",
+                 "latents_seed_0.png", "decoded_seed_1.png", "primitives/seed_1/params.msgpack"):
+        assert os.path.exists(os.path.join(run, name)), name
+    summary = json.load(open(os.path.join(run, "summary.json")))
+    assert [r["seed"] for r in summary["runs"]] == [0, 1]
+    assert all(np.isfinite(r["val_nll"]) and r["val_kl"] >= 0 for r in summary["runs"])
+    prim0 = P.Primitives.load(os.path.join(run, "primitives", "seed_0"))
+    assert prim0.config.hidden == 16 and prim0.config.c == 3 and prim0.config.gru_layers == 1
+
+    # rerun with more updates: resumes at step 10, logs continue without duplicates
+    assert pt.main(["--dataset", data, "--seeds", "0,1", "--num-updates", "20", "--run-dir", run] + TINY) == 0
+    steps = [r["step"] for r in read_csv(os.path.join(run, "pretrain.csv")) if r["run"] == 0]
+    assert steps == [5, 10, 15, 20]
+    prim0b = P.Primitives.load(os.path.join(run, "primitives", "seed_0"))
+    moved = jax.tree.map(lambda a, b: not np.array_equal(a, b), prim0.params, prim0b.params)
+    assert any(jax.tree.leaves(moved))
+
+
+def test_python_api_and_primitives_functions(tmp_path):
+    rng = np.random.default_rng(1)
+    ds = Dataset.from_episodes([{"observations": rng.normal(size=(9, 3)).astype(np.float32),
+                                 "actions": rng.uniform(-2, 2, size=(9, 2)).astype(np.float32)}
+                                for _ in range(5)])
+    prim = pt.pretrain(ds, pt.PretrainConfig(c=3, hidden=16, latent_dim=4, batch_size=8, log_every=5,
+                                             progress=False), num_updates=5, val_fraction=0.0)
+    assert isinstance(prim, P.Primitives)
+    # actions outside [-1, 1] and no declared bounds: the decoder is bounded by the data range
+    assert prim.config.action_low == pytest.approx(tuple(ds.actions.min(0)))
+    w = jax.tree.map(jnp.asarray, all_windows(ds, 3))
+    z = P.encode(prim, w.observations, w.actions, w.mask)
+    mu, log_std = prim.encode(w.observations, w.actions, w.mask)
+    np.testing.assert_array_equal(np.asarray(z), np.asarray(mu))
+    zs = P.encode(prim, w.observations, w.actions, w.mask, key=jax.random.key(0))
+    assert zs.shape == z.shape and not np.allclose(zs, z)
+    a = P.decode(prim, w.observations[:, 0], z)
+    assert a.shape == (z.shape[0], 2)
+    assert np.all(np.asarray(a) >= ds.actions.min(0) - 1e-6) and np.all(np.asarray(a) <= ds.actions.max(0) + 1e-6)
+    np.testing.assert_allclose(np.asarray(prim.decode_fn(prim.decoder_params, w.observations[:, 0], z)), np.asarray(a))
+    pm, pls = P.prior(prim, w.observations[:, 0])
+    assert pm.shape == z.shape and np.all(np.isfinite(np.asarray(pls)))
+    path = prim.save(str(tmp_path / "prim"))
+    back = P.Primitives.load(path)
+    assert back.config == prim.config
+    np.testing.assert_array_equal(np.asarray(P.encode(back, w.observations, w.actions, w.mask)), np.asarray(z))
+    with pytest.raises(CheckpointError):
+        P.Primitives.load(str(tmp_path / "nothing"))
+    with pytest.raises(ConfigError):
+        pt.pretrain(ds, pt.PretrainConfig(), no_such_option=1)
