@@ -241,10 +241,13 @@ def update(state: OPALState, batch, key: jax.Array, cfg: OPALConfig):
 def make_step_fn(cfg: OPALConfig):
     """step_fn(state, data: DeviceData, key) -> (state, metrics): sample a batch, update."""
     from opal_jax.data.windows import sample_windows
+    from opal_jax.train.sharding import shard_batch
 
     def step_fn(state: OPALState, data, key: jax.Array):
         k_batch, k_z = jax.random.split(key)
-        batch = sample_windows(data, k_batch, cfg.batch_size, cfg.c)
+        # shard_batch: split the batch over a 'data' mesh axis if the trainer runs on one
+        # (identity on a single device).
+        batch = shard_batch(sample_windows(data, k_batch, cfg.batch_size, cfg.c))
         return update(state, batch, k_z, cfg)
 
     return step_fn

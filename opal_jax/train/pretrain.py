@@ -82,6 +82,8 @@ class PretrainConfig:
     """Also write TensorBoard logs."""
     progress: bool = True
     """Progress bar."""
+    devices: str = "1"
+    """Devices to spread runs (then each batch) over: a number or 'all' (train/sharding.py)."""
 
     def model_config(self, obs_dim: int, act_dim: int, action_low=-1.0, action_high=1.0) -> opal.OPALConfig:
         hidden, layers = (200, 4) if self.paper else (self.hidden, self.gru_layers)
@@ -193,8 +195,12 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         with open(os.path.join(config.run_dir, "opal_config.json"), "w") as f:
             json.dump({"pretrain": dataclasses.asdict(config), "model": dataclasses.asdict(cfg),
                        "dataset": ds.source, "train_windows": data.num_windows}, f, indent=1)
+    from opal_jax.train.sharding import make_mesh, parse_devices
+
+    n_dev = parse_devices(config.devices)
+    mesh = None if n_dev == 1 else make_mesh(n_dev, runs=len(seeds))
     result = train(init_fn, opal.make_step_fn(cfg), data, tcfg, seeds, hparams=hparams,
-                   run_dir=config.run_dir,
+                   run_dir=config.run_dir, mesh=mesh,
                    eval_fn=make_eval_fn(cfg, val_batch) if val_batch is not None else None)
 
     prims = [Primitives(params=unstack(result.state, i).params, config=cfg) for i in range(len(seeds))]
@@ -234,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # `--seeds 0,1,2` (the issue's spelling) as well as tyro's `--seeds 0 1 2`
     argv = [tok for a in argv for tok in (a.split(",") if "," in a and not a.startswith("-") else [a])]
-    config = tyro.cli(PretrainConfig, args=argv, description=__doc__.split("\n\n")[0])
+    config = tyro.cli(PretrainConfig, args=argv, prog="python -m opal_jax pretrain",
+                      description=__doc__.split("\n\n")[0])
     if not config.dataset:
         print("pretrain: --dataset PATH is required", file=sys.stderr)
         return 2
