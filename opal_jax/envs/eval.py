@@ -31,8 +31,8 @@ def make_evaluator(env, policy_fn: Callable, num_episodes: int = 100, *, horizon
                    init_carry: Any = None, num_trajectories: int = 10) -> Callable:
     """-> pure `run(params, key) -> dict of arrays`, to jit (or call inside a bigger jit).
 
-    Output: `success (E,)` float, `steps (E,)` int32 (steps until done, = horizon when never
-    done), `final_distance (E,)`, `return (E,)`, `goal (E, 2)`, `xy (K, T+1, 2)` the first K
+    Output: `success (E,)` float (1 if `metrics['success']` was ever 1), `steps (E,)` int32
+    (steps until done, = horizon when never done), `final_distance (E,)`, `return (E,)`, `goal (E, 2)`, `xy (K, T+1, 2)` the first K
     episodes' xy (frozen after done), with E = num_episodes, K = num_trajectories, T = horizon.
     """
     if num_episodes < 1:
@@ -55,7 +55,7 @@ def make_evaluator(env, policy_fn: Callable, num_episodes: int = 100, *, horizon
             carry = init_carry
 
         def step(c, k):
-            state, carry, done, steps, ret = c
+            state, carry, done, steps, ret, succeeded = c
             if stateful:
                 action, new_carry = policy_fn(params, state.obs, carry, k)
             else:
@@ -68,13 +68,15 @@ def make_evaluator(env, policy_fn: Callable, num_episodes: int = 100, *, horizon
             ret = ret + jnp.where(alive, nxt.reward, 0.0)
             steps = steps + alive.astype(jnp.int32)
             done = jnp.where(alive, nxt.done, done)
-            return (state, carry, done, steps, ret), get_xy(state.data)
+            succeeded = jnp.maximum(succeeded, jnp.where(alive, nxt.metrics["success"], 0.0))
+            return (state, carry, done, steps, ret, succeeded), get_xy(state.data)
 
         xy0 = get_xy(state.data)
-        c0 = (state, carry, state.done, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32))
-        (state, _, done, steps, ret), xy = jax.lax.scan(step, c0, jax.random.split(k_run, horizon))
+        zero = jnp.zeros((), jnp.float32)
+        c0 = (state, carry, state.done, jnp.zeros((), jnp.int32), zero, zero)
+        (state, _, done, steps, ret, succeeded), xy = jax.lax.scan(step, c0, jax.random.split(k_run, horizon))
         xy = jnp.concatenate([xy0[None], xy])
-        return {"success": state.metrics["success"], "steps": steps,
+        return {"success": succeeded, "steps": steps,
                 "final_distance": state.metrics["distance"], "return": ret,
                 "goal": state.info["goal"], "xy": xy}
 
