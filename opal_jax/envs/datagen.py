@@ -53,8 +53,9 @@ class CollectConfig:
     """steps per episode (D4RL diverse: 1000)."""
     action_noise: float = 0.2
     """std of the Gaussian added to the controller's action before clipping."""
-    num_envs: int = 256
-    """parallel environments (at most the number of episodes)."""
+    num_envs: int = 1000
+    """parallel environments (at most the number of episodes: 1e6 transitions = 1000 episodes
+    run as one round on a GPU)."""
     chunk: int = 100
     """env steps per jitted lax.scan call (one progress-bar tick)."""
     terminals: str = "goal"
@@ -114,7 +115,7 @@ def _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg: Colle
 
 
 def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=None, controller_params=None,
-            action_noise: float = 0.2, episode_length: int = 1000, num_envs: int = 256, chunk: int = 100,
+            action_noise: float = 0.2, episode_length: int = 1000, num_envs: int = 1000, chunk: int = 100,
             terminals: str = "goal", progress: bool = True):
     """Collect a diverse dataset -> (Dataset, metadata dict). See the module docstring."""
     from opal_jax.data import Dataset

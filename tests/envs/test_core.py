@@ -8,8 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from opal_jax.envs.core import (AutoResetWrapper, EnvState, Env, EpisodeWrapper, VmapWrapper,
-                                wrap_for_training)
+from opal_jax.envs.core import AutoResetWrapper, Env, EnvState, EpisodeWrapper, VmapWrapper, wrap_for_training
 from opal_jax.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(120)
