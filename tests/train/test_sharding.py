@@ -93,20 +93,22 @@ def test_one_device_mesh_runs_the_sharded_path_bit_identically():
     assert [r["loss"] for r in meshed.history] == [r["loss"] for r in plain.history]
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(560)
 def test_four_device_suite_in_subprocess():
     """Runs tests/train/test_sharding_multidevice.py where JAX starts with 4 CPU devices."""
     flags = os.environ.get("XLA_FLAGS", "")
     env = {
         **os.environ,
-        "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false",
+        # 4 fake devices; low optimisation: these tests compile far more than they compute
+        "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false "
+                     "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true",
         "OPAL_JAX_MULTIDEVICE": "1",  # there, too few devices is an error, not a skip
         "JAX_PLATFORMS": "cpu",
         "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
     }
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/train/test_sharding_multidevice.py"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=230,
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=540,  # generous: 8 helpers may share 2 cores
     )
     assert proc.returncode == 0, f"4-device suite failed:\n{proc.stdout[-6000:]}\n{proc.stderr[-3000:]}"
     assert " passed" in proc.stdout and "skipped" not in proc.stdout, proc.stdout[-2000:]

@@ -6,6 +6,9 @@ in such a subprocess; in an ordinary pytest process (one device) it is skipped. 
 
     XLA_FLAGS="--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false" \
         .venv/bin/python -m pytest -q tests/train/test_sharding_multidevice.py
+
+(test_sharding.py also passes --xla_backend_optimization_level=0: compiling, not running, is
+what these tests spend their time on, and both sides of every comparison share the flags.)
 """
 
 import os
@@ -124,11 +127,12 @@ def test_seed_sweep_sharded_over_4_devices_equals_one_device():
 
 
 def test_hparam_sweep_sharded():
-    hp = {"lr": jnp.asarray([0.0, 0.01, 0.05, 0.1])}
-    seeds = [0, 0, 0, 0]  # same init, different learning rates
-    one = train(toy.init_with_hparams, toy.step_fn, DATA, CFG, seeds=seeds, hparams=hp)
-    swept = train(toy.init_with_hparams, toy.step_fn, DATA, CFG, seeds=seeds, hparams=hp, mesh=mesh(4, 1))
-    np.testing.assert_array_equal(np.asarray(swept.state.w), np.asarray(one.state.w))
+    ref = reference("toy", (0, 1, 2, 3))  # toy's default lr is 0.05
+    hp = {"lr": jnp.asarray([0.0, 0.05, 0.05, 0.05])}
+    swept = train(toy.init_with_hparams, toy.step_fn, DATA, CFG, seeds=[0, 1, 2, 3], hparams=hp, mesh=mesh(4, 1))
+    np.testing.assert_array_equal(np.asarray(swept.state.w[1:]), np.asarray(ref.state.w[1:]))
+    w0 = toy.init_fn(jax.random.fold_in(jax.random.PRNGKey(0), 0)).w
+    np.testing.assert_array_equal(np.asarray(swept.state.w[0]), np.asarray(w0))  # lr 0: unchanged
     np.testing.assert_array_equal(np.asarray(swept.state.lr), np.asarray(hp["lr"]))
     assert swept.state.lr.sharding.spec == P("seeds")
 
@@ -183,3 +187,99 @@ def test_given_state_is_placed_on_mesh():
     on_mesh = train(toy.init_fn, toy.step_fn, DATA, CFG, seeds=[0, 1, 2, 3], state=copy(), mesh=mesh(4, 1))
     assert on_mesh.state.w.sharding.spec == P("seeds")
     np.testing.assert_array_equal(np.asarray(on_mesh.state.w), np.asarray(on_one.state.w))
+
+
+# --------------------------------------------------------------------- the real learners
+
+REAL_CFG = TrainConfig(num_steps=4, log_every=2, progress=False)
+REAL_TOL = dict(rtol=2e-4, atol=2e-5)  # Adam divides by sqrt(v): reduction-order noise grows a bit
+
+
+def assert_trees_close(a, b, **tol):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
+
+
+def opal_setup():
+    opal = pytest.importorskip("opal_jax.agents.opal")
+    from opal_jax.data.dataset import Dataset
+    from opal_jax.data.windows import sample_windows
+
+    rng = np.random.default_rng(0)
+    episodes = [{"observations": rng.normal(size=(12, 4)).astype(np.float32),
+                 "actions": rng.uniform(-0.9, 0.9, size=(12, 2)).astype(np.float32)} for _ in range(6)]
+    cfg = opal.OPALConfig(obs_dim=4, act_dim=2, c=3, latent_dim=2, hidden=8, gru_layers=1, batch_size=8)
+    data = Dataset.from_episodes(episodes).to_device(cfg.c)
+
+    def step_fn(state, data, key):
+        # opal.make_step_fn's three lines, with the batch passed through the data-parallel hook
+        k_batch, k_z = jax.random.split(key)
+        batch = sharding.shard_batch(sample_windows(data, k_batch, cfg.batch_size, cfg.c))
+        return opal.update(state, batch, k_z, cfg)
+
+    return opal, cfg, data, step_fn
+
+
+def same_program(step_a, step_b, init_fn, data):
+    """Both step functions trace to the same jaxpr on one device (nothing is compiled or run)."""
+    key = jax.random.PRNGKey(0)
+    state = jax.eval_shape(init_fn, key)
+    return str(jax.make_jaxpr(step_a)(state, data, key)) == str(jax.make_jaxpr(step_b)(state, data, key))
+
+
+def stacked_init(init_fn, runs):
+    return jax.jit(jax.vmap(init_fn))(jax.random.split(jax.random.PRNGKey(0), runs))
+
+
+def compare_on_mesh(init_fn, step_fn, data, runs, m):
+    """The same training from the same stacked state on one device and on mesh `m`."""
+    state = stacked_init(init_fn, runs)
+    seeds = list(range(runs))
+    one = train(init_fn, step_fn, data, REAL_CFG, seeds=seeds, state=jax.tree.map(jnp.copy, state))
+    dp = train(init_fn, step_fn, data, REAL_CFG, seeds=seeds, state=state, mesh=m)
+    return one, dp
+
+
+def test_opal_update_data_parallel_equals_one_device():
+    opal, cfg, data, step_fn = opal_setup()
+
+    def init_fn(key):
+        return opal.init(key, cfg)
+
+    assert same_program(step_fn, opal.make_step_fn(cfg), init_fn, data)
+    one, dp = compare_on_mesh(init_fn, step_fn, data, 2, mesh(2, 2))
+    assert_trees_close(dp.state.params, one.state.params, **REAL_TOL)
+    for a, b in zip(one.history, dp.history, strict=True):
+        np.testing.assert_allclose(b["loss"], a["loss"], rtol=1e-4)
+    enc = jax.tree.leaves(dp.state.params["encoder"])[0]
+    assert enc.sharding.spec == P("seeds") and not np.allclose(np.asarray(enc[0]), np.asarray(enc[1]))
+
+
+def test_cql_update_data_parallel_equals_one_device():
+    cql = pytest.importorskip("opal_jax.agents.cql")
+    from opal_jax.data.relabel import Transitions, sample_transitions
+
+    rng = np.random.default_rng(1)
+    m, ds, dz = 64, 3, 2
+    data = jax.tree.map(jnp.asarray, Transitions(
+        observations=rng.normal(size=(m, ds)).astype(np.float32),
+        actions=rng.uniform(-0.9, 0.9, size=(m, dz)).astype(np.float32),
+        rewards=rng.normal(size=(m,)).astype(np.float32),
+        next_observations=rng.normal(size=(m, ds)).astype(np.float32),
+        dones=(rng.uniform(size=(m,)) < 0.1).astype(np.float32),
+        discount_sum=np.ones((m,), np.float32)))
+    cfg = cql.CQLConfig(obs_dim=ds, action_dim=dz, actor_hidden=(8, 8), critic_hidden=(8, 8),
+                        batch_size=8, num_cql_actions=2)
+
+    def step_fn(state, data, key):  # cql.make_step_fn with the data-parallel hook
+        k_batch, k_update = jax.random.split(key)
+        batch = sharding.shard_batch(sample_transitions(data, k_batch, cfg.batch_size))
+        return cql.update(state, batch, k_update, cfg)
+
+    init_fn = cql.make_init_fn(cfg)
+    assert same_program(step_fn, cql.make_step_fn(cfg), init_fn, data)
+    one, dp = compare_on_mesh(init_fn, step_fn, data, 1, mesh(1, 4))
+    assert_trees_close(dp.state, one.state, **REAL_TOL)
+    for a, b in zip(one.history, dp.history, strict=True):
+        for k in a:
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-3, atol=1e-5, err_msg=k)
