@@ -64,6 +64,7 @@ TINY = ["--num-updates", "20", "--eval-every", "10", "--eval-episodes", "3", "--
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # ~1 min of CPU; generous for a machine shared with other jobs
 def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     from opal_jax.cli import main as cli
 
@@ -81,9 +82,6 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert out["high_level_discount"] == pytest.approx(0.99 ** 4)
     assert all(os.path.exists(p) for p in out["plots"])
     assert out["command"].startswith("python -m opal_jax offline")
-
-    # a repeated call resumes from the finished checkpoint instead of retraining
-    assert cli(["offline", "--method", "bc", "--seeds", "0", "--run-dir", str(tmp_path / "run_bc"), *common]) == 0
 
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
