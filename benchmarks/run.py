@@ -13,11 +13,11 @@ GPU; --quick uses a small network (H=32, 2 GRU layers) and few updates, for a CP
 
 Registry (`--only` picks entries; default all):
   opal        opal_jax.agents.opal update (sampling included), fast BiGRU, each batch size
+  opal_seeds  `--seeds` independent runs vmapped in one jit (throughput, windows/s)
   opal_refgru the same update with the reference flax nn.RNN(GRUCell) encoder GRU
   gru         the encoder GRU alone, forward+backward: reference vs fast (rolled / unrolled /
-              autodiff backward)
-  opal_seeds  `--seeds` independent runs vmapped in one jit (throughput, windows/s)
-  opal_autodiff  ablation: fast BiGRU with autodiff's backward pass (smallest batch)
+              autodiff backward / gates recomputed)
+  opal_variants  ablations at the smallest batch: autodiff backward; gates recomputed
   torch       benchmarks/torch_opal.py (plain PyTorch, cuDNN GRU) if torch imports
   envs        benchmarks/envs_bench.py:run(quick) if that file exists
 """
@@ -137,19 +137,51 @@ _NOT_KERNELS = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant"
 _INSTR = re.compile(r"^\s+(?:ROOT\s+)?%?[\w.\-]+\s*=\s*.*?\s([a-z][a-z0-9\-]*)\((.*)$")
 
 
-def count_kernels(hlo_text: str, updates: int | None = None) -> dict[str, int]:
+def _part_of_name(name: str) -> str:
+    if "bigru" in name:
+        return "gru_backward" if "transpose(" in name else "gru_forward"
+    if "jvp(" not in name and "transpose(" not in name and not name.endswith("while/body/add") and (
+            "tree_" in name or name.rsplit("/", 1)[-1] in ("add", "sub", "mul", "div", "sqrt", "pow")):
+        return "optimizer"  # optax's per-leaf Adam arithmetic (outside the differentiated loss)
+    return "rest"
+
+
+def _kernel_part(line: str, computations: dict[str, list[str]]) -> str:
+    """Which part of an OPAL update a kernel belongs to, from the op_name JAX stamps on its
+    root or, for a fusion XLA named itself (pads, transposes), on the ops fused inside it."""
+    m = re.search(r'op_name="([^"]+)"', line)
+    if m is not None:
+        return _part_of_name(m.group(1))
+    callee = re.search(r"calls=%?([\w.\-]+)", line)
+    inner = [re.search(r'op_name="([^"]+)"', x) for x in computations.get(callee.group(1), [])] if callee else []
+    parts = {_part_of_name(x.group(1)) for x in inner if x is not None}
+    # A fusion holding any backward op runs in the backward pass (XLA also fuses recomputed
+    # forward values into backward kernels).
+    return next((p for p in ("gru_backward", "gru_forward", "optimizer", "rest") if p in parts), "xla_glue")
+
+
+def count_kernels(hlo_text: str, updates: int | None = None) -> dict[str, Any]:
     """Launches per update, read off optimized HLO: in every computation that is not a fusion's
     body, each top-level instruction that is not bookkeeping (a fusion, custom-call, copy, ...)
     is one kernel on a GPU; a while loop runs its body `known_trip_count` times. The update
     loop is the while whose trip count is `updates` (K), so `kernels_per_update` counts what one
-    update launches, nested time loops (the reference GRU's) multiplied out. A rough count
-    (cuBLAS may launch two kernels for one gemm), meant for comparing variants."""
+    update launches, nested time loops (the reference GRU's) multiplied out, and
+    `kernels_by_part` splits that count by origin (encoder GRU forward / backward, optimizer,
+    XLA-inserted glue, the rest). A rough count (cuBLAS may launch two kernels for one gemm),
+    meant for comparing variants."""
+    lines = hlo_text.splitlines()
+    bodies: dict[str, list[str]] = {}
+    for line in lines:
+        if line and not line[0].isspace() and line.rstrip().endswith("{") and "(" in line:
+            body = bodies.setdefault(line.split()[0].lstrip("%"), [])
+        elif line.startswith("  ") and bodies:
+            body.append(line)
     comps: dict[str, dict] = {}
     cur = None
-    for line in hlo_text.splitlines():
+    for line in lines:
         if line and not line[0].isspace() and line.rstrip().endswith("{") and "(" in line:
             name = line.split()[1] if line.startswith("ENTRY") else line.split()[0]
-            cur = comps.setdefault(name.lstrip("%"), {"kernels": 0, "whiles": [], "calls": []})
+            cur = comps.setdefault(name.lstrip("%"), {"parts": {}, "whiles": [], "calls": []})
             continue
         m = _INSTR.match(line) if cur is not None else None
         if m is None:
@@ -165,25 +197,44 @@ def count_kernels(hlo_text: str, updates: int | None = None) -> dict[str, int]:
             if callee:
                 cur["calls"].append(callee.group(1))
         elif op not in _NOT_KERNELS:
-            cur["kernels"] += 1
+            part = _kernel_part(line, bodies)
+            cur["parts"][part] = cur["parts"].get(part, 0) + 1
 
-    def executed(name: str, depth: int = 0) -> int:
+    def executed(name: str, depth: int = 0) -> dict[str, int]:
         c = comps.get(name)
+        out: dict[str, int] = {}
         if c is None or depth > 50:
-            return 0
-        n = c["kernels"] + sum(executed(k, depth + 1) for k in c["calls"])
-        return n + sum(t * (executed(b, depth + 1) + executed(cd, depth + 1)) for b, cd, t in c["whiles"])
+            return out
+
+        def add(parts: dict[str, int], times: int = 1):
+            for k, v in parts.items():
+                out[k] = out.get(k, 0) + times * v
+
+        add(c["parts"])
+        for callee in c["calls"]:
+            add(executed(callee, depth + 1))
+        for body, cond, trip in c["whiles"]:
+            add(executed(body, depth + 1), trip)
+            add(executed(cond, depth + 1), trip)
+        return out
 
     whiles = [w for c in comps.values() for w in c["whiles"]]
     entry = next((n for n in comps if n.startswith("main")), None)
     update_loops = [w for w in whiles if w[2] == updates] if updates else []
-    per_update = executed(update_loops[0][0]) + executed(update_loops[0][1]) if update_loops else None
-    return {"kernels_per_update": per_update, "kernels_whole_call": executed(entry) if entry else None,
+    by_part = None
+    if update_loops:
+        by_part = executed(update_loops[0][0])
+        for k, v in executed(update_loops[0][1]).items():
+            by_part[k] = by_part.get(k, 0) + v
+    return {"kernels_per_update": sum(by_part.values()) if by_part is not None else None,
+            "kernels_by_part": by_part,
+            "kernels_whole_call": sum(executed(entry).values()) if entry else None,
             "while_loops": len(whiles)}
 
 
 # --------------------------------------------------------------------------- data and OPAL
 
+@functools.lru_cache(maxsize=1)
 def random_device_data(num_transitions: int = 100_000, episode_len: int = 1000, seed: int = 0):
     from opal_jax.data.dataset import Dataset
 
@@ -267,12 +318,15 @@ def bench_opal(ctx: Context) -> None:
         _time_opal(ctx, "opal_jax", b)
 
 
-def bench_opal_autodiff_gru(ctx: Context) -> None:
-    """Ablation: the fast BiGRU with autodiff's backward pass instead of the hand-written one."""
+def bench_opal_variants(ctx: Context) -> None:
+    """Ablations at the smallest batch: the fast BiGRU with autodiff's backward pass instead of
+    the hand-written one, and with gates recomputed in the backward pass instead of saved."""
     from opal_jax.nets.gru import BiGRU
 
     with encoder_gru(functools.partial(BiGRU, custom_vjp=False)):
         _time_opal(ctx, "opal_jax_autodiff_gru", min(ctx.cfg.batches))
+    with encoder_gru(functools.partial(BiGRU, recompute_gates=True)):
+        _time_opal(ctx, "opal_jax_recompute_gru", min(ctx.cfg.batches))
 
 
 def bench_opal_refgru(ctx: Context) -> None:
@@ -300,6 +354,7 @@ def bench_gru(ctx: Context) -> None:
     variants = {"bigru_reference": BiGRUReference(cfg.hidden, cfg.gru_layers),
                 "bigru_fast_rolled": BiGRU(cfg.hidden, cfg.gru_layers, unroll=1),
                 "bigru_fast_autodiff": BiGRU(cfg.hidden, cfg.gru_layers, custom_vjp=False),
+                "bigru_fast_recompute": BiGRU(cfg.hidden, cfg.gru_layers, recompute_gates=True),
                 "bigru_fast": BiGRU(cfg.hidden, cfg.gru_layers)}
     for what, model in variants.items():
         params = jax.jit(model.init)(jax.random.key(1), x)
@@ -349,13 +404,14 @@ def bench_envs(ctx: Context) -> None:
         ctx.rows.append(row)
 
 
+# Most informative first: a GPU run cut short by --max-seconds keeps these.
 REGISTRY: dict[str, Callable[[Context], None]] = {
     "torch": bench_torch,
     "opal": bench_opal,
+    "opal_seeds": bench_opal_seeds,
     "opal_refgru": bench_opal_refgru,
     "gru": bench_gru,
-    "opal_seeds": bench_opal_seeds,
-    "opal_autodiff": bench_opal_autodiff_gru,
+    "opal_variants": bench_opal_variants,
     "envs": bench_envs,
 }
 
@@ -366,7 +422,8 @@ def add_ratios(rows: list[dict]) -> None:
     update; GRU rows: the reference GRU."""
     index = {(r["what"], r.get("batch")): r for r in rows}
     for r in rows:
-        refs = {k: ["bigru_reference"] for k in ("bigru_fast", "bigru_fast_rolled", "bigru_fast_autodiff")}.get(
+        refs = {k: ["bigru_reference"] for k in ("bigru_fast", "bigru_fast_rolled", "bigru_fast_autodiff",
+                                                 "bigru_fast_recompute")}.get(
             r["what"], ["torch_reference", "opal_jax_reference_gru"] if r["what"].startswith("opal_jax") else [])
         for ref in refs:
             ref_row = index.get((ref, r["batch"]))

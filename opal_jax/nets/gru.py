@@ -69,6 +69,11 @@ class BiGRU(nn.Module):
     # batched matmul, and the weight gradients of all steps as single matmuls afterwards,
     # instead of autodiff's per-step weight-gradient matmuls. Same function, same gradients.
     custom_vjp: bool = True
+    # With custom_vjp: keep only the hidden states for the backward pass and recompute the
+    # gates there (all steps' recurrent matmuls as one batched matmul), so each forward step is
+    # a matmul and a single gate fusion. Same values and gradients; which is faster is the
+    # GPU's call (benchmarks/run.py "gru" / "opal_variants").
+    recompute_gates: bool = False
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -83,8 +88,10 @@ class BiGRU(nn.Module):
             bi = self.param(f"layer_{layer}_input_bias", nn.initializers.zeros_init(), (2, 3 * h))
             wh = self.param(f"layer_{layer}_recurrent_kernel", _recurrent_kernel_init, (2, h, 3 * h))
             bh = self.param(f"layer_{layer}_recurrent_bias", nn.initializers.zeros_init(), (2, h))
-            layer_fn = bigru_layer_vjp if self.custom_vjp else bigru_layer
-            x = layer_fn(x, wi, bi, wh, bh, self.unroll)
+            if self.custom_vjp:
+                x = bigru_layer_vjp(x, wi, bi, wh, bh, self.unroll, self.recompute_gates)
+            else:
+                x = bigru_layer(x, wi, bi, wh, bh, self.unroll)
         return x
 
 
@@ -141,20 +148,41 @@ def bigru_layer(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, u
     return _batch_major(_recurrence(xi, recurrent_kernel, recurrent_bias, unroll, save=False))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
-def bigru_layer_vjp(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll=True):
-    """`bigru_layer` with a hand-written backward pass (same values, same gradients)."""
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def bigru_layer_vjp(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll=True,
+                    recompute=False):
+    """`bigru_layer` with a hand-written backward pass (same values, same gradients).
+    `recompute`: save only the hidden states and recompute the gates in the backward pass."""
     return bigru_layer(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll)
 
 
-def _layer_fwd(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll):
+def _layer_fwd(x, input_kernel, input_bias, recurrent_kernel, recurrent_bias, unroll, recompute):
     xi = _input_projection(x, input_kernel, input_bias)
+    if recompute:
+        hs = _recurrence(xi, recurrent_kernel, recurrent_bias, unroll, save=False)
+        return _batch_major(hs), (x, input_kernel, recurrent_kernel, recurrent_bias, xi, hs)
     hs, h_prev, r, z, n, hn = _recurrence(xi, recurrent_kernel, recurrent_bias, unroll, save=True)
     return _batch_major(hs), (x, input_kernel, recurrent_kernel, h_prev, r, z, n, hn)
 
 
-def _layer_bwd(unroll, res, dy):
-    x, input_kernel, recurrent_kernel, h_prev, r, z, n, hn = res
+def _recompute_gates(xi, recurrent_kernel, recurrent_bias, hs):
+    """r, z, n, hn of every step from the saved hidden states: h_{t-1} for all steps at once."""
+    hidden = recurrent_kernel.shape[1]
+    h_prev = jnp.concatenate([jnp.zeros_like(hs[:1]), hs[:-1]], axis=0)
+    gh = jnp.einsum("tkbh,khg->tkbg", h_prev, recurrent_kernel)
+    r = jax.nn.sigmoid(xi[..., :hidden] + gh[..., :hidden])
+    z = jax.nn.sigmoid(xi[..., hidden : 2 * hidden] + gh[..., hidden : 2 * hidden])
+    hn = gh[..., 2 * hidden :] + recurrent_bias[:, None, :]
+    n = jnp.tanh(xi[..., 2 * hidden :] + r * hn)
+    return h_prev, r, z, n, hn
+
+
+def _layer_bwd(unroll, recompute, res, dy):
+    if recompute:
+        x, input_kernel, recurrent_kernel, recurrent_bias, xi, hs = res
+        h_prev, r, z, n, hn = _recompute_gates(xi, recurrent_kernel, recurrent_bias, hs)
+    else:
+        x, input_kernel, recurrent_kernel, h_prev, r, z, n, hn = res
     hidden = recurrent_kernel.shape[1]
     batch, steps, d_in = x.shape
     # dy (B, T, 2H) -> time-major per direction, the same reindexing as the outputs got.

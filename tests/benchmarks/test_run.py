@@ -66,11 +66,12 @@ def test_quick_gru_run_writes_rows(tmp_path):
     assert run.main(["--quick", "--only", "gru", "--batches", "4", "--reps", "1", "--hidden", "8", "--gru-layers", "1",
                      "--out", str(out)]) == 0
     rows = json.loads(out.read_text())
-    assert [r["what"] for r in rows] == ["bigru_reference", "bigru_fast_rolled", "bigru_fast_autodiff", "bigru_fast"]
+    assert [r["what"] for r in rows] == ["bigru_reference", "bigru_fast_rolled", "bigru_fast_autodiff",
+                                           "bigru_fast_recompute", "bigru_fast"]
     for r in rows:
         assert r["updates_per_s"] > 0 and r["windows_per_s"] == pytest.approx(4 * r["updates_per_s"])
         assert {"device", "batch", "command", "date", "ratio_vs_reference"} <= set(r)
         assert r["kernels_per_update"] > 0
     # Unrolled straight-line code has no time loop left: fewer launches than the rolled loop.
-    assert rows[3]["kernels_per_update"] < rows[1]["kernels_per_update"]
-    assert rows[3]["ratio_vs_reference"] is not None
+    assert rows[-1]["kernels_per_update"] < rows[1]["kernels_per_update"]
+    assert rows[-1]["ratio_vs_reference"] is not None

@@ -17,6 +17,12 @@ from opal_jax.data.windows import WindowBatch  # noqa: E402
 
 
 def test_torch_loss_and_grads_equal_jax():
+    # Full float32 matmuls on the JAX side: on a GPU XLA would otherwise use TF32 (~1e-3).
+    with jax.default_matmul_precision("highest"):
+        _check_torch_equals_jax()
+
+
+def _check_torch_equals_jax():
     cfg = opal.OPALConfig(obs_dim=5, act_dim=3, c=4, latent_dim=2, hidden=8, gru_layers=2, batch_size=6)
     key = jax.random.key(0)
     params = opal.init_params(key, cfg)

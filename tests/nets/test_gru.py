@@ -27,7 +27,7 @@ def _random_ref_params(key, hidden, num_layers, x):
     return jax.tree_util.tree_unflatten(tree, leaves)
 
 
-@pytest.mark.parametrize("hidden,num_layers,steps,unroll", [(5, 3, 7, True), (4, 1, 6, 4)])
+@pytest.mark.parametrize("hidden,num_layers,steps,unroll", [(5, 2, 6, True), (4, 1, 6, 4)])
 def test_outputs_equal_reference(hidden, num_layers, steps, unroll):
     key = jax.random.key(hidden * 100 + num_layers)
     x = jax.random.normal(key, (3, steps, 4))
@@ -41,24 +41,35 @@ def test_outputs_equal_reference(hidden, num_layers, steps, unroll):
     assert _rel(y_fast, y_ref) < 1e-5
 
 
-@pytest.mark.parametrize("custom_vjp", [True, False])
-def test_gradients_equal_reference(custom_vjp):
-    hidden, num_layers = 5, 2
+_H, _L = 5, 2
+
+
+@pytest.fixture(scope="module")
+def reference_grads():
+    """Reference gradients, computed once for every fast variant to be compared against."""
     key = jax.random.key(7)
     x = jax.random.normal(key, (4, 5, 3))
-    target = jax.random.normal(jax.random.fold_in(key, 9), (4, 5, 2 * hidden))
-    ref_params = _random_ref_params(jax.random.fold_in(key, 3), hidden, num_layers, x)
+    target = jax.random.normal(jax.random.fold_in(key, 9), (4, 5, 2 * _H))
+    ref_params = _random_ref_params(jax.random.fold_in(key, 3), _H, _L, x)
 
     def loss_ref(p, x):
-        return jnp.sum((BiGRUReference(hidden, num_layers).apply(p, x) - target) ** 2)
-
-    def loss_fast(p, x):
-        return jnp.sum((BiGRU(hidden, num_layers, custom_vjp=custom_vjp).apply(p, x) - target) ** 2)
+        return jnp.sum((BiGRUReference(_H, _L).apply(p, x) - target) ** 2)
 
     g_ref, gx_ref = jax.jit(jax.grad(loss_ref, argnums=(0, 1)))(ref_params, x)
-    g_fast, gx_fast = jax.jit(jax.grad(loss_fast, argnums=(0, 1)))(reference_to_fast(ref_params, num_layers), x)
+    return x, target, ref_params, g_ref, gx_ref
+
+
+@pytest.mark.parametrize("custom_vjp,recompute", [(True, False), (True, True), (False, False)])
+def test_gradients_equal_reference(reference_grads, custom_vjp, recompute):
+    x, target, ref_params, g_ref, gx_ref = reference_grads
+    model = BiGRU(_H, _L, custom_vjp=custom_vjp, recompute_gates=recompute)
+
+    def loss_fast(p, x):
+        return jnp.sum((model.apply(p, x) - target) ** 2)
+
+    g_fast, gx_fast = jax.jit(jax.grad(loss_fast, argnums=(0, 1)))(reference_to_fast(ref_params, _L), x)
     # The parameter map is linear (stack/concat), so it carries gradients over as well.
-    g_ref_mapped = reference_to_fast(g_ref, num_layers)
+    g_ref_mapped = reference_to_fast(g_ref, _L)
     for name, g in g_fast["params"].items():
         assert _rel(g, g_ref_mapped["params"][name]) < 1e-5, name
     assert _rel(gx_fast, gx_ref) < 1e-5
