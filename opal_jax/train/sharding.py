@@ -213,10 +213,11 @@ def parse_devices_arg(value: str) -> int | None:
 
 def mesh_from_flags(devices: int | None, runs: int, distributed: bool = False) -> Mesh | None:
     """What a command does with --devices/--distributed: None (no mesh, the default
-    single-device path) for one device on one host, else `make_mesh(devices, runs=runs)`."""
+    single-device path) when that selects one device on one host, else
+    `make_mesh(devices, runs=runs)`."""
     if distributed:
         initialize_distributed()
-    if devices == 1 and jax.process_count() == 1:
+    if len(_select_devices(devices)) == 1 and jax.process_count() == 1:
         return None
     return make_mesh(devices, runs=runs)
 
@@ -227,3 +228,109 @@ def describe(mesh: Mesh | None) -> str:
         return "one device (no mesh)"
     axes = " x ".join(f"{k}={v}" for k, v in dict(mesh.shape).items())
     return f"{axes} over {mesh.size} {mesh.devices.flat[0].platform} devices"
+
+
+# ----------------------------------------------------------------------------- check / benchmark
+
+def synthetic_job(learner: str, batch_size: int, hidden: int, gru_layers: int = 1, num_cql_actions: int = 10,
+                  seed: int = 0):
+    """(cfg, init_fn, step_fn, data) of a real learner on random data of antmaze's sizes (ds=29,
+    da=8, dz=8), its sampled batch passed through `shard_batch`: OPAL's own make_step_fn (which
+    calls it); for CQL, make_step_fn plus the hook (tests/train/test_sharding_multidevice.py
+    checks that this traces to cql.make_step_fn's program on one device). Nothing is downloaded."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    ds, da, dz = 29, 8, 8
+    if learner == "opal":
+        from opal_jax.agents import opal
+        from opal_jax.data.dataset import Dataset
+
+        cfg = opal.OPALConfig(obs_dim=ds, act_dim=da, latent_dim=dz, hidden=hidden, gru_layers=gru_layers,
+                              batch_size=batch_size)
+        episodes = [{"observations": rng.normal(size=(200, ds)).astype(np.float32),
+                     "actions": rng.uniform(-0.9, 0.9, size=(200, da)).astype(np.float32)} for _ in range(50)]
+        data = Dataset.from_episodes(episodes).to_device(cfg.c)
+        return cfg, (lambda key: opal.init(key, cfg)), opal.make_step_fn(cfg), data  # calls shard_batch
+    if learner == "cql":
+        from opal_jax.agents import cql
+        from opal_jax.data.relabel import Transitions, sample_transitions
+
+        m = 10_000
+        cfg = cql.CQLConfig(obs_dim=ds, action_dim=dz, batch_size=batch_size, num_cql_actions=num_cql_actions,
+                            actor_hidden=(hidden,) * 3, critic_hidden=(hidden,) * 3)
+        data = jax.tree.map(jnp.asarray, Transitions(
+            observations=rng.normal(size=(m, ds)).astype(np.float32),
+            actions=rng.uniform(-0.9, 0.9, size=(m, dz)).astype(np.float32),
+            rewards=(rng.uniform(size=m) < 0.05).astype(np.float32),
+            next_observations=rng.normal(size=(m, ds)).astype(np.float32),
+            dones=(rng.uniform(size=m) < 0.01).astype(np.float32),
+            discount_sum=np.ones(m, np.float32)))
+
+        def step_fn(state, data, key):  # cql.make_step_fn with the hook (until cql.py calls it)
+            k_batch, k_update = jax.random.split(key)
+            return cql.update(state, shard_batch(sample_transitions(data, k_batch, cfg.batch_size)), k_update, cfg)
+
+        return cfg, cql.make_init_fn(cfg), step_fn, data
+    raise ConfigError(f"--learner must be 'opal' or 'cql', got {learner!r}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m opal_jax.train.sharding`: train a real learner on random data on a mesh,
+    print updates/s as JSON and, with --check, the largest difference to the same run on one
+    device without a mesh."""
+    import json
+
+    from opal_jax.train.loop import TrainConfig, train
+
+    p = argparse.ArgumentParser(prog="python -m opal_jax.train.sharding", description=main.__doc__)
+    add_device_arguments(p)
+    p.add_argument("--learner", default="opal", choices=["opal", "cql"])
+    p.add_argument("--seeds", type=int, default=1, help="runs trained side by side (vmapped, 'seeds' axis)")
+    p.add_argument("--steps", type=int, default=600, help="updates per run")
+    p.add_argument("--log-every", type=int, default=200, help="updates per jitted chunk (first one = compile)")
+    p.add_argument("--batch-size", type=int, default=None, help="default: 50 (opal), 256 (cql)")
+    p.add_argument("--hidden", type=int, default=None, help="default: 200 (opal), 256 (cql)")
+    p.add_argument("--gru-layers", type=int, default=4)
+    p.add_argument("--force-mesh", action="store_true",
+                   help="use a mesh even on one device (runs the sharded code path there)")
+    p.add_argument("--check", action="store_true", help="also train without a mesh and compare")
+    p.add_argument("--out", default=None, help="also write the JSON here")
+    a = p.parse_args(argv)
+    if a.steps < 2 * a.log_every:
+        p.error("--steps must be >= 2 * --log-every (the first chunk compiles and is not timed)")
+    if a.distributed:
+        initialize_distributed()
+    batch = a.batch_size or (50 if a.learner == "opal" else 256)
+    hidden = a.hidden or (200 if a.learner == "opal" else 256)
+    _, init_fn, step_fn, data = synthetic_job(a.learner, batch, hidden, a.gru_layers)
+    mesh = make_mesh(a.devices, runs=a.seeds) if a.force_mesh else mesh_from_flags(a.devices, runs=a.seeds)
+    cfg = TrainConfig(num_steps=a.steps, log_every=a.log_every, progress=False, desc=a.learner)
+    seeds = list(range(a.seeds))
+    res = train(init_fn, step_fn, data, cfg, seeds=seeds, mesh=mesh)
+    out = {
+        "learner": a.learner, "mesh": describe(mesh), "device_kind": jax.devices()[0].device_kind,
+        "runs": a.seeds, "batch_size": batch, "hidden": hidden, "steps": a.steps,
+        "updates_per_s_per_run": round(res.steps_per_second, 2),
+        "updates_per_s_all_runs": round(res.steps_per_second * a.seeds, 2),
+        "final_loss": [r.get("loss", r.get("critic_loss")) for r in res.history[-a.seeds:]],
+    }
+    if mesh is not None:
+        out["state_sharding"] = str(jax.tree.leaves(res.state)[0].sharding.spec)
+    if a.check:
+        ref = train(init_fn, step_fn, data, cfg, seeds=seeds)
+        diffs = [float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+                 for x, y in zip(jax.tree.leaves(res.state), jax.tree.leaves(ref.state), strict=True)
+                 if np.issubdtype(np.asarray(x).dtype, np.floating)]
+        out["max_abs_diff_vs_one_device"] = max(diffs)
+        out["one_device_updates_per_s_per_run"] = round(ref.steps_per_second, 2)
+    text = json.dumps(out)
+    print(text)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

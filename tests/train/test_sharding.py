@@ -112,3 +112,14 @@ def test_four_device_suite_in_subprocess():
     )
     assert proc.returncode == 0, f"4-device suite failed:\n{proc.stdout[-6000:]}\n{proc.stderr[-3000:]}"
     assert " passed" in proc.stdout and "skipped" not in proc.stdout, proc.stdout[-2000:]
+
+
+def test_benchmark_command_rejects_bad_flags(capsys):
+    with pytest.raises(SystemExit):
+        sharding.main(["--steps", "10", "--log-every", "10"])  # no chunk left to time
+    assert "--steps must be >= 2 * --log-every" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sharding.main(["--devices", "none"])
+    with pytest.raises(ConfigError, match="visible"):
+        sharding.main(["--devices", str(jax.device_count() + 1), "--learner", "cql", "--hidden", "4",
+                       "--batch-size", "4", "--steps", "2", "--log-every", "1"])

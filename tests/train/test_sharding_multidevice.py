@@ -200,31 +200,20 @@ def assert_trees_close(a, b, **tol):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
 
 
-def opal_setup():
-    opal = pytest.importorskip("opal_jax.agents.opal")
-    from opal_jax.data.dataset import Dataset
-    from opal_jax.data.windows import sample_windows
-
-    rng = np.random.default_rng(0)
-    episodes = [{"observations": rng.normal(size=(12, 4)).astype(np.float32),
-                 "actions": rng.uniform(-0.9, 0.9, size=(12, 2)).astype(np.float32)} for _ in range(6)]
-    cfg = opal.OPALConfig(obs_dim=4, act_dim=2, c=3, latent_dim=2, hidden=8, gru_layers=1, batch_size=8)
-    data = Dataset.from_episodes(episodes).to_device(cfg.c)
-
-    def step_fn(state, data, key):
-        # opal.make_step_fn's three lines, with the batch passed through the data-parallel hook
-        k_batch, k_z = jax.random.split(key)
-        batch = sharding.shard_batch(sample_windows(data, k_batch, cfg.batch_size, cfg.c))
-        return opal.update(state, batch, k_z, cfg)
-
-    return opal, cfg, data, step_fn
-
-
 def same_program(step_a, step_b, init_fn, data):
     """Both step functions trace to the same jaxpr on one device (nothing is compiled or run)."""
     key = jax.random.PRNGKey(0)
     state = jax.eval_shape(init_fn, key)
     return str(jax.make_jaxpr(step_a)(state, data, key)) == str(jax.make_jaxpr(step_b)(state, data, key))
+
+
+def calls_shard_batch(step_fn, init_fn, data, m):
+    """Traced under mesh `m`, the step constrains its batch to the 'data' axis. (Equal numbers
+    alone would not show it: a replicated batch gives them too, just without the speed-up.)"""
+    state = jax.eval_shape(init_fn, jax.random.PRNGKey(0))
+    with jax.set_mesh(m):
+        jaxpr = str(jax.make_jaxpr(step_fn)(state, data, jax.random.PRNGKey(0)))
+    return "spec=P('data',)" in jaxpr
 
 
 def stacked_init(init_fn, runs):
@@ -240,46 +229,21 @@ def compare_on_mesh(init_fn, step_fn, data, runs, m):
     return one, dp
 
 
-def test_opal_update_data_parallel_equals_one_device():
-    opal, cfg, data, step_fn = opal_setup()
-
-    def init_fn(key):
-        return opal.init(key, cfg)
-
-    assert same_program(step_fn, opal.make_step_fn(cfg), init_fn, data)
-    one, dp = compare_on_mesh(init_fn, step_fn, data, 2, mesh(2, 2))
-    assert_trees_close(dp.state.params, one.state.params, **REAL_TOL)
-    for a, b in zip(one.history, dp.history, strict=True):
-        np.testing.assert_allclose(b["loss"], a["loss"], rtol=1e-4)
-    enc = jax.tree.leaves(dp.state.params["encoder"])[0]
-    assert enc.sharding.spec == P("seeds") and not np.allclose(np.asarray(enc[0]), np.asarray(enc[1]))
-
-
-def test_cql_update_data_parallel_equals_one_device():
-    cql = pytest.importorskip("opal_jax.agents.cql")
-    from opal_jax.data.relabel import Transitions, sample_transitions
-
-    rng = np.random.default_rng(1)
-    m, ds, dz = 64, 3, 2
-    data = jax.tree.map(jnp.asarray, Transitions(
-        observations=rng.normal(size=(m, ds)).astype(np.float32),
-        actions=rng.uniform(-0.9, 0.9, size=(m, dz)).astype(np.float32),
-        rewards=rng.normal(size=(m,)).astype(np.float32),
-        next_observations=rng.normal(size=(m, ds)).astype(np.float32),
-        dones=(rng.uniform(size=(m,)) < 0.1).astype(np.float32),
-        discount_sum=np.ones((m,), np.float32)))
-    cfg = cql.CQLConfig(obs_dim=ds, action_dim=dz, actor_hidden=(8, 8), critic_hidden=(8, 8),
-                        batch_size=8, num_cql_actions=2)
-
-    def step_fn(state, data, key):  # cql.make_step_fn with the data-parallel hook
-        k_batch, k_update = jax.random.split(key)
-        batch = sharding.shard_batch(sample_transitions(data, k_batch, cfg.batch_size))
-        return cql.update(state, batch, k_update, cfg)
-
-    init_fn = cql.make_init_fn(cfg)
-    assert same_program(step_fn, cql.make_step_fn(cfg), init_fn, data)
-    one, dp = compare_on_mesh(init_fn, step_fn, data, 1, mesh(1, 4))
+@pytest.mark.parametrize("learner, runs, layout", [("opal", 2, (2, 2)), ("cql", 1, (1, 4))])
+def test_real_update_data_parallel_equals_one_device(learner, runs, layout):
+    """OPAL pretraining and CQL, their batch through shard_batch, on 4 devices == on one."""
+    agent = pytest.importorskip(f"opal_jax.agents.{learner}")
+    cfg, init_fn, step_fn, data = sharding.synthetic_job(learner, batch_size=8, hidden=8, gru_layers=1,
+                                                         num_cql_actions=2)
+    # the hooked step is the learner's own make_step_fn plus shard_batch (identity here: no mesh)
+    assert same_program(step_fn, agent.make_step_fn(cfg), init_fn, data)
+    assert calls_shard_batch(step_fn, init_fn, data, mesh(*layout))
+    one, dp = compare_on_mesh(init_fn, step_fn, data, runs, mesh(*layout))
     assert_trees_close(dp.state, one.state, **REAL_TOL)
     for a, b in zip(one.history, dp.history, strict=True):
         for k in a:
             np.testing.assert_allclose(b[k], a[k], rtol=1e-3, atol=1e-5, err_msg=k)
+    leaf = jax.tree.leaves(dp.state)[0]
+    assert leaf.sharding.spec == P("seeds")
+    if runs > 1:
+        assert not np.allclose(np.asarray(leaf[0]), np.asarray(leaf[1]))  # the runs really differ
