@@ -12,7 +12,6 @@ from opal_jax.agents import sac
 from opal_jax.errors import ConfigError
 from opal_jax.nets.actors import PolicyDist
 
-
 # --------------------------------------------------------------------------- KL penalty
 
 

@@ -1,0 +1,342 @@
+"""Online RL on primitives (paper Sec. 5.3, appendix A.2): SAC+OPAL against flat SAC and SAC+BC.
+
+    python -m opal_jax online --env antmaze-medium --reward sparse --seeds 0,1,2,3
+
+* `sac_opal`: the primitives are frozen; SAC learns the task policy pi_psi(z|s) on
+  `LatentActionWrapper(EpisodeWrapper(env))`, where one action z runs the primitive policy for
+  c steps (summed discounted reward, discount gamma^k, masked after done), with the reward
+  penalised by `kl_weight * KL(pi_psi(.|s) || rho(.|s))`. Exploration before learning starts
+  samples z from the prior.
+* `sac`: SAC on raw actions from scratch. `sac_bc`: the same, its actor first fit by BC on the
+  undirected dataset (the paper's SAC+BC).
+
+All seeds of a method train in one vmapped jit (`train/loop.py`); every env step is taken in
+`num_envs` MJX envs at once. Learning curves are against *low-level* env steps (a latent
+transition counts its k <= c steps), so methods compare at equal interaction. Evaluation: the
+D4RL protocol (`envs/eval.py`, 100 episodes, deterministic policies; the hierarchical policy
+picks z every c steps). Writes `results/<env>-diverse/<method>_<reward>.json` and a plot
+`results/<env>-diverse/online_<reward>.png` (mean and min/max over seeds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import shlex
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from experiments.imitation import (
+    PrimitiveSettings,
+    cached_env,
+    device_name,
+    get_primitives,
+    load_dataset_for,
+    make_seed_evaluator,
+    parse_seeds,
+    write_results,
+)
+from opal_jax.errors import ConfigError
+
+METHODS = ("sac_opal", "sac", "sac_bc")
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineExpConfig:
+    """Online RL: SAC+OPAL vs SAC and SAC+BC (paper Table 3)."""
+
+    env: str = "antmaze-medium"
+    """Env name (a dataset name like antmaze-medium-diverse also works)."""
+    reward: str = "sparse"
+    """'sparse' 1[||g - xy|| <= 0.5] or 'dense' -||g - xy||."""
+    seeds: str = "0"
+    """Comma-separated seeds, trained together in one vmapped jit."""
+    methods: str = "sac_opal,sac,sac_bc"
+    """Which of sac_opal, sac, sac_bc to run."""
+    dataset: str | None = None
+    """Undirected dataset (default data/<env>-diverse.hdf5): primitives (if pre-trained here) and SAC+BC."""
+    num_transitions: int = 0
+    """If the dataset file is missing, collect this many transitions here (envs/datagen.py)."""
+    data_seed: int = 0
+    """Seed of that collection."""
+    primitives: str | None = None
+    """Saved Primitives directory (default runs/<env>-diverse/primitives); pre-trained there if missing."""
+    c: int = 10
+    """Primitive length (pre-training only)."""
+    latent_dim: int = 8
+    """dim z (pre-training only)."""
+    opal_hidden: int = 200
+    """OPAL width H (pre-training only)."""
+    gru_layers: int = 4
+    """Encoder GRU layers (pre-training only)."""
+    opal_steps: int = 20_000
+    """OPAL updates when pre-training here."""
+    env_steps: int = 2_500_000
+    """Low-level env steps per seed (paper: 2.5e6 medium, 17.5e6 large)."""
+    num_envs: int = 1024
+    """Parallel envs per seed."""
+    updates_per_step: int = 16
+    """SAC updates per loop step (one action in each of num_envs envs)."""
+    batch_size: int = 256
+    """SAC batch."""
+    buffer_size: int = 1_000_000
+    """Replay capacity (transitions of the env SAC acts in)."""
+    learning_starts: int = 10_000
+    """Exploration transitions before learning."""
+    actor_hidden: tuple[int, ...] = (256, 256, 256)
+    """Task policy / actor widths (paper: 3x256)."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Q widths (rlkit)."""
+    lr: float = 3e-4
+    """Actor, critic and temperature learning rate (paper: 3e-4)."""
+    gamma: float = 0.99
+    """Per low-level step discount (a latent transition of k steps discounts by gamma^k)."""
+    kl_weight: float = 0.1
+    """Weight of KL(pi_psi(.|s) || rho(.|s)) in the latent reward."""
+    init_alpha: float = 0.1
+    """Initial SAC temperature."""
+    bc_steps: int = 20_000
+    """BC updates on the dataset for sac_bc's actor."""
+    evals: int = 10
+    """Evaluation points along training (plus the end)."""
+    eval_episodes: int = 100
+    """Episodes per evaluation and seed (D4RL: 100)."""
+    eval_horizon: int | None = None
+    """Evaluation episode length; None: the env's."""
+    log_every: int = 10
+    """Loop steps per jitted chunk."""
+    out: str = "results"
+    """Results root."""
+    progress: bool = True
+    """Progress bars."""
+
+    def __post_init__(self):
+        bad = set(self.methods.split(",")) - set(METHODS)
+        if bad:
+            raise ConfigError(f"unknown methods {sorted(bad)}; choose from {', '.join(METHODS)}")
+        if self.reward not in ("sparse", "dense"):
+            raise ConfigError(f"--reward must be 'sparse' or 'dense', got {self.reward!r}")
+        for name in ("env_steps", "num_envs", "updates_per_step", "evals", "log_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+
+def _primitives_decode(prim, obs, z, key):
+    from opal_jax import primitives as P
+
+    return P.decode(prim, obs, z)  # the primitive policy's mode: exploration comes from pi_psi
+
+
+def build(cfg: OnlineExpConfig, method: str, prim=None):
+    """(init_fn, step_fn, data, sac_cfg, iterations, transitions_per_step) for one method."""
+    from opal_jax import primitives as P
+    from opal_jax.agents import sac
+    from opal_jax.envs.core import EpisodeWrapper
+    from opal_jax.envs.hierarchical import LatentActionWrapper
+    from opal_jax.envs.registry import parse_name
+
+    spec = parse_name(cfg.env)
+    base = cached_env(spec.env_name, reward_type=cfg.reward)
+    episodic = EpisodeWrapper(base, base.horizon)
+    hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
+                        kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0)
+    if method == "sac_opal":
+        env = LatentActionWrapper(episodic, _primitives_decode, prim.c, cfg.gamma, latent_size=prim.latent_dim)
+        sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim, squash=False,
+                                actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
+                                batch_size=cfg.batch_size)
+        steps_per_transition = prim.c
+        fns = sac.make_online_fns(
+            env, sac_cfg, _online_cfg(cfg), hparams=hp,
+            explore_fn=lambda data, obs, key: P.sample_prior(data, obs, key),
+            env_step_fn=lambda data, s, z: env.step(s, z, params=data),
+            prior_fn_of=lambda data: (lambda obs: P.prior(data, obs)))
+        data = prim
+    else:
+        sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=base.action_size, squash=True,
+                                actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
+                                batch_size=cfg.batch_size)
+        steps_per_transition = 1
+        fns = sac.make_online_fns(episodic, sac_cfg, _online_cfg(cfg), hparams=hp)
+        data = None
+    iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
+    return (*fns, data, sac_cfg, iterations)
+
+
+def _online_cfg(cfg: OnlineExpConfig):
+    from opal_jax.agents import sac
+
+    return sac.OnlineConfig(num_envs=cfg.num_envs, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
+                            updates_per_step=cfg.updates_per_step, gamma=cfg.gamma)
+
+
+def bc_actor_params(cfg: OnlineExpConfig, sac_cfg, seeds, dataset):
+    """Per-seed (stacked) actor parameters fit by max-likelihood BC on the dataset's actions."""
+    from opal_jax.train.loop import TrainConfig, train
+
+    actor = sac_cfg.actor()
+    opt = optax.adam(cfg.lr)
+    x, y = jnp.asarray(dataset.observations), jnp.asarray(np.clip(dataset.actions, -0.999, 0.999))
+
+    def init_fn(key):
+        p = actor.init(key, jnp.zeros((1, sac_cfg.obs_dim)))
+        return {"params": p, "opt": opt.init(p)}
+
+    def step_fn(state, data, key):
+        idx = jax.random.randint(key, (cfg.batch_size,), 0, data[0].shape[0])
+        loss = lambda p: -jnp.mean(actor.apply(p, data[0][idx]).log_prob(data[1][idx]))
+        nll, g = jax.value_and_grad(loss)(state["params"])
+        upd, o = opt.update(g, state["opt"], state["params"])
+        return {"params": optax.apply_updates(state["params"], upd), "opt": o}, {"nll": nll}
+
+    res = train(init_fn, step_fn, (x, y), TrainConfig(cfg.bc_steps, max(1, min(500, cfg.bc_steps)),
+                                                      progress=cfg.progress, desc="sac_bc: BC"), seeds)
+    return res.state["params"]
+
+
+@functools.lru_cache(maxsize=8)
+def _flat_policy(sac_cfg):
+    from opal_jax.agents import sac
+
+    return lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _latent_policy(sac_cfg, c):
+    from opal_jax.agents import sac
+    from opal_jax.envs.hierarchical import hierarchical_policy
+
+    task = lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=True)
+    return hierarchical_policy(task, _primitives_decode, c)
+
+
+def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, dataset_fn=None) -> dict:
+    from opal_jax.envs.hierarchical import HierarchicalParams
+    from opal_jax.envs.registry import parse_name
+    from opal_jax.train.loop import TrainConfig, init_runs, train
+
+    t0 = time.time()
+    init_fn, step_fn, data, sac_cfg, iterations = build(cfg, method, prim)
+    eval_env = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward)
+    state = None
+    if method == "sac_bc":
+        actor = bc_actor_params(cfg, sac_cfg, seeds, dataset_fn())
+        state = init_runs(init_fn, seeds)
+        from opal_jax.agents.sac import _adam
+
+        state = state.replace(sac=jax.vmap(lambda s, p: s.replace(actor_params=p, actor_opt=_adam(s.hparams.actor_lr).init(p)))(
+            state.sac, actor))
+        # eager construction can share one buffer between leaves (e.g. the learning rate in
+        # hparams and in the optimiser state); the trainer donates the state, so copy each leaf
+        state = jax.tree.map(lambda x: jnp.array(x, copy=True), state)
+
+    if method == "sac_opal":
+        pol = _latent_policy(sac_cfg, prim.c)
+        evaluate = make_seed_evaluator(eval_env, pol, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
+                                       init_carry=pol.init(prim.latent_dim), key_offset=2_000_003)
+        params_of = lambda actor: HierarchicalParams(actor, jax.tree.map(
+            lambda x: jnp.broadcast_to(x, (len(seeds),) + x.shape), prim))
+    else:
+        evaluate = make_seed_evaluator(eval_env, _flat_policy(sac_cfg), seeds, cfg.eval_episodes,
+                                       horizon=cfg.eval_horizon, key_offset=2_000_003)
+        params_of = lambda actor: actor
+
+    def eval_fn(st, step):
+        return {"success": np.asarray(evaluate(params_of(st.sac.actor_params))),
+                "env_steps": np.asarray(jax.device_get(st.env_steps))}
+
+    log_every = min(cfg.log_every, iterations)
+    eval_every = max(1, iterations // cfg.evals)
+    res = train(init_fn, step_fn, data, TrainConfig(num_steps=iterations, log_every=log_every, eval_every=eval_every,
+                                                    progress=cfg.progress, desc=method), seeds, eval_fn=eval_fn,
+                state=state)
+    rows = [r for r in res.history if "eval/success" in r]
+    steps = sorted({r["step"] for r in rows})
+    curve_steps = [[next(r["eval/env_steps"] for r in rows if r["step"] == s and r["run"] == i) for s in steps]
+                   for i in range(len(seeds))]
+    curve_success = [[next(r["eval/success"] for r in rows if r["step"] == s and r["run"] == i) for s in steps]
+                     for i in range(len(seeds))]
+    train_rows = [r for r in res.history if "critic_loss" in r]
+    return {
+        "method": method, "reward": cfg.reward, "seeds": seeds,
+        "final_success": [c[-1] for c in curve_success],
+        # 'step' (the x axis table/plots read) is low-level env steps, mean over seeds; the
+        # per-seed counts differ slightly when episodes end inside a latent action
+        "curves": {"step": np.mean(np.asarray(curve_steps, float), axis=0).tolist(), "x": "env_steps",
+                   "env_steps": curve_steps, "success": curve_success, "loop_step": steps},
+        "eval_episodes": cfg.eval_episodes,
+        "train_curves": {k: [[r[k] for r in train_rows if r["run"] == i] for i in range(len(seeds))]
+                         for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior")
+                         if train_rows and k in train_rows[0]},
+        "iterations": iterations, "updates_per_second": res.steps_per_second,
+        "wall_clock_s": time.time() - t0,
+    }
+
+
+def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for method, r in results.items():
+        x = np.mean(np.asarray(r["curves"]["env_steps"], float), axis=0)
+        y = 100 * np.asarray(r["curves"]["success"], float)
+        ax.plot(x, y.mean(0), label=method)
+        ax.fill_between(x, y.min(0), y.max(0), alpha=0.2)
+    ax.set_xlabel("low-level env steps")
+    ax.set_ylabel("success rate (%)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
+    from opal_jax.envs.registry import parse_name
+
+    seeds = parse_seeds(cfg.seeds)
+    env_id = parse_name(cfg.env).dataset_name
+    methods = cfg.methods.split(",")
+    cache = {}
+
+    def dataset():
+        if "ds" not in cache:
+            cache["ds"] = load_dataset_for(cfg.env, cfg.dataset, cfg.num_transitions, cfg.data_seed, cfg.progress)
+        return cache["ds"]
+
+    prim = None
+    if "sac_opal" in methods:
+        prim = get_primitives(PrimitiveSettings(
+            path=cfg.primitives or os.path.join("runs", env_id, "primitives"), c=cfg.c, latent_dim=cfg.latent_dim,
+            hidden=cfg.opal_hidden, gru_layers=cfg.gru_layers, steps=cfg.opal_steps), dataset, cfg.progress)
+    written, results = {}, {}
+    for method in methods:
+        r = run_method(cfg, method, seeds, prim, dataset)
+        r.update(env=env_id, config=dataclasses.asdict(cfg), device=device_name(),
+                 command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
+        results[method] = r
+        name = f"{method}_{cfg.reward}"
+        written[name] = write_results(cfg.out, env_id, name, r)
+        print(f"[online] {name}: final success per seed {r['final_success']} "
+              f"after {np.mean([c[-1] for c in r['curves']['env_steps']]):.3g} env steps, {r['wall_clock_s']:.0f}s")
+    plot = os.path.join(cfg.out, env_id, f"online_{cfg.reward}.png")
+    plot_curves(results, plot, f"{env_id} ({cfg.reward} reward), {len(seeds)} seeds")
+    print(f"[online] wrote {sorted(written.values())} and {plot}")
+    return written
+
+
+def main(argv: list[str]) -> int:
+    import tyro
+
+    cfg = tyro.cli(OnlineExpConfig, args=argv)
+    run(cfg, argv)
+    return 0

@@ -1,0 +1,67 @@
+"""Online RL experiment: config checks and a tiny CPU run of the CLI on PointMaze umaze."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import online
+from opal_jax.errors import ConfigError
+
+
+def test_bad_config():
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(methods="sac,ppo")
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(reward="shaped")
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(num_envs=0)
+
+
+def test_iterations_count_low_level_steps():
+    """Latent transitions count c env steps each, so SAC+OPAL runs c times fewer loop steps."""
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.primitives import Primitives
+
+    cfg = online.OnlineExpConfig(env="pointmaze-umaze", env_steps=1000, num_envs=10)
+    prim = Primitives(params=init_params(jax.random.PRNGKey(0), OPALConfig(obs_dim=4, act_dim=2, c=5, latent_dim=2,
+                                                                            hidden=8, gru_layers=1)),
+                      config=OPALConfig(obs_dim=4, act_dim=2, c=5, latent_dim=2, hidden=8, gru_layers=1))
+    assert online.build(cfg, "sac_opal", prim)[-1] == 20
+    assert online.build(cfg, "sac", None)[-1] == 100
+
+
+@pytest.mark.slow
+def test_tiny_cli_run(tmp_path):
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.data import Dataset, write_d4rl
+    from opal_jax.primitives import Primitives
+
+    ocfg = OPALConfig(obs_dim=4, act_dim=2, c=5, latent_dim=2, hidden=16, gru_layers=1)
+    Primitives(params=init_params(jax.random.PRNGKey(0), ocfg), config=ocfg).save(str(tmp_path / "prim"))
+    rng = np.random.default_rng(0)
+    ds = Dataset.from_arrays(rng.normal(size=(200, 4)).astype(np.float32),
+                             rng.uniform(-1, 1, size=(200, 2)).astype(np.float32))
+    write_d4rl(ds, str(tmp_path / "d.hdf5"))
+    out = tmp_path / "results"
+    argv = ["--env", "pointmaze-umaze", "--reward", "dense", "--seeds", "0,1", "--methods", "sac_opal,sac_bc",
+            "--dataset", str(tmp_path / "d.hdf5"), "--primitives", str(tmp_path / "prim"),
+            "--env-steps", "400", "--num-envs", "4", "--updates-per-step", "1", "--batch-size", "16",
+            "--buffer-size", "256", "--learning-starts", "16", "--actor-hidden", "16", "16", "--critic-hidden", "16",
+            "--bc-steps", "10", "--evals", "2", "--eval-episodes", "2", "--eval-horizon", "30", "--log-every", "5",
+            "--out", str(out), "--no-progress"]
+    assert online.main(argv) == 0
+    for name, transitions_per_step in (("sac_opal_dense", 5), ("sac_bc_dense", 1)):
+        r = json.loads((out / "pointmaze-umaze-diverse" / f"{name}.json").read_text())
+        assert r["seeds"] == [0, 1] and len(r["final_success"]) == 2
+        steps = np.asarray(r["curves"]["env_steps"])
+        assert steps.shape[0] == 2 and np.all(np.diff(steps, axis=1) > 0)
+        # low-level steps: 4 envs x (5 per latent transition | 1) per loop step, fewer only when
+        # an episode ends inside a latent action
+        assert steps[0, -1] <= r["iterations"] * 4 * transitions_per_step
+        assert steps[0, -1] >= 0.5 * r["iterations"] * 4 * transitions_per_step
+        assert np.all(np.isfinite(r["train_curves"]["critic_loss"]))
+    assert (out / "pointmaze-umaze-diverse" / "online_dense.png").exists()
