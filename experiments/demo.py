@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
              "--eval-every", "100", "--eval-episodes", "10", "--log-every", "50", "--c", "5"] if args.quick else []
     for method in args.methods.split(","):
         argv_m = ["--env", args.env, "--method", method, "--seeds", args.seeds, "--dataset", dataset,
-                  "--results-dir", args.results_dir, "--run-dir", os.path.join(args.run_dir, method), *quick]
+                  "--results-dir", args.results_dir, "--run-dir", args.run_dir, *quick]
         if args.no_progress:
             argv_m.append("--no-progress")
         print(f"[demo] python -m opal_jax offline {' '.join(argv_m)}")

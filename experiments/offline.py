@@ -52,7 +52,7 @@ class OfflineConfig:
     env: str = "pointmaze-umaze-diverse"
     """dataset / env name, e.g. antmaze-medium-diverse."""
     method: str = "cql_opal"
-    """cql_opal | cql_opal_c1 | cql | iql | bc."""
+    """cql_opal | cql_opal_c1 | cql | iql | bc, or several comma-separated (one dataset for all)."""
     seeds: tuple[int, ...] = (0,)
     """seeds, trained together in one vmapped jit."""
     dataset: str | None = None
@@ -108,7 +108,7 @@ class OfflineConfig:
     """key of the evaluation episodes (the same goals for every method and seed)."""
     log_every: int | None = None
     run_dir: str | None = None
-    """checkpoints and logs (default runs/offline/<env>/<tag>)."""
+    """root of checkpoints and logs; each method uses <run_dir>/<tag> (default runs/offline/<env>)."""
     results_dir: str = "results"
     tag: str | None = None
     """results file name; default: the method (+ _z<dim> when dim z != 8)."""
@@ -210,7 +210,9 @@ def load_or_generate(cfg: OfflineConfig):
         return load_dataset(cfg.dataset), {"dataset": cfg.dataset}
     from opal_jax.envs.datagen import collect
 
+    t0 = time.time()
     ds, meta = collect(cfg.env, int(cfg.num_transitions), cfg.data_seed, progress=cfg.progress)
+    meta["generate_s"] = time.time() - t0
     if cfg.save_dataset:
         from opal_jax.data.writers import write_d4rl
 
@@ -481,8 +483,9 @@ def plot_heatmap(path: str, maze_name: str, xy, steps, title: str) -> str:
 
 # --------------------------------------------------------------------------- main
 
-def run(cfg: OfflineConfig, argv: list[str] | None = None) -> dict:
-    """The whole pipeline for one (env, method); returns the results payload (also written)."""
+def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = None) -> dict:
+    """The whole pipeline for one (env, method); returns the results payload (also written).
+    `data` = (Dataset, metadata) reuses an already loaded/generated dataset."""
     from opal_jax.data.relabel import flat_transitions, to_device
     from opal_jax.envs.registry import parse_name
     from opal_jax.train.loop import TrainConfig, train
@@ -490,7 +493,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None) -> dict:
     cfg = resolve(cfg)
     spec = parse_name(cfg.env)
     tag = result_tag(cfg)
-    run_dir = cfg.run_dir or os.path.join("runs", "offline", spec.dataset_name, tag)
+    run_dir = os.path.join(cfg.run_dir or os.path.join("runs", "offline", spec.dataset_name), tag)
     os.makedirs(run_dir, exist_ok=True)
     if cfg.devices != 1:
         print(f"[offline] --devices {cfg.devices}: this command runs on one device", file=sys.stderr)
@@ -500,7 +503,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None) -> dict:
     timings = {}
 
     t0 = time.time()
-    ds, data_meta = load_or_generate(cfg)
+    ds, data_meta = data if data is not None else load_or_generate(cfg)
     timings["data_s"] = time.time() - t0
     print(f"[offline] data: {len(ds)} transitions, {ds.num_episodes} episodes, "
           f"{int(ds.rewards.sum())} reward steps ({timings['data_s']:.0f} s)")
@@ -620,7 +623,20 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         cfg = parse_args(argv)
-        run(cfg, argv)
+        methods = [m for m in cfg.method.split(",") if m]
+        if len(methods) > 1:  # one dataset (generated once) for several methods, one after another
+            if cfg.tag:
+                raise ConfigError("--tag names one results file; drop it when --method lists several")
+            for m in methods:
+                resolve(dataclasses.replace(cfg, method=m))  # fail on a bad name before any work
+            first = resolve(dataclasses.replace(cfg, method=methods[0]))
+            t0 = time.time()
+            data = load_or_generate(first)
+            print(f"[offline] data ready in {time.time() - t0:.0f} s; methods: {', '.join(methods)}")
+            for m in methods:
+                run(dataclasses.replace(cfg, method=m), argv, data=data)
+        else:
+            run(cfg, argv)
     except ConfigError as e:
         print(f"offline: {e}", file=sys.stderr)
         return 2

@@ -71,11 +71,10 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
     res = str(tmp_path / "results")
     common = ["--env", "pointmaze-umaze-diverse", "--dataset", data, "--results-dir", res, *TINY]
-    assert cli(["offline", "--method", "cql_opal", "--seeds", "0,1", "--c", "4", "--latent-dim", "2",
+    # two methods in one call: the dataset is loaded once
+    assert cli(["offline", "--method", "cql_opal,bc", "--seeds", "0,1", "--c", "4", "--latent-dim", "2",
                 "--pretrain-updates", "10", "--pretrain-batch", "8", "--pretrain-hidden", "8",
-                "--finetune-updates", "10", "--run-dir", str(tmp_path / "run_opal"), *common]) == 0
-    assert cli(["offline", "--method", "bc", "--seeds", "0", "--run-dir", str(tmp_path / "run_bc"), *common]) == 0
-
+                "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common]) == 0
     out = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "cql_opal_z2.json")))
     assert out["seeds"] == [0, 1] and len(out["final_success"]) == 2
     assert out["curves"]["step"] == [10, 20] and np.shape(out["curves"]["success"]) == (2, 2)
@@ -83,5 +82,7 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert all(os.path.exists(p) for p in out["plots"])
     assert out["command"].startswith("python -m opal_jax offline")
 
+    bc = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
+    assert bc["method"] == "bc" and len(bc["final_success"]) == 2
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
