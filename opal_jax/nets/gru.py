@@ -53,8 +53,9 @@ def _recurrent_kernel_init(key: jax.Array, shape: tuple[int, ...], dtype: Any = 
 
 
 class BiGRU(nn.Module):
-    """x: (B, T, D) -> (B, T, 2*hidden): per-step outputs of the last layer, forward and
+    """x: (..., T, D) -> (..., T, 2*hidden): per-step outputs of the last layer, forward and
     backward directions concatenated. Each layer's input is the previous layer's output.
+    Leading axes (none, one or several) are batch axes, as for flax's nn.RNN.
 
     Parameters per layer `layer_{i}`: `input_kernel (D, 2, 3H)`, `input_bias (2, 3H)`,
     `recurrent_kernel (2, H, 3H)`, `recurrent_bias (2, H)` (the b_hn of the n gate);
@@ -77,11 +78,13 @@ class BiGRU(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        if x.ndim != 3:
-            raise ConfigError(f"BiGRU expects (batch, time, features), got shape {x.shape}")
+        if x.ndim < 2:
+            raise ConfigError(f"BiGRU expects (..., time, features), got shape {x.shape}")
         if self.hidden <= 0 or self.num_layers <= 0:
             raise ConfigError(f"BiGRU needs hidden > 0 and num_layers > 0, got {self.hidden}, {self.num_layers}")
         h = self.hidden
+        lead = x.shape[:-2]
+        x = x.reshape((-1,) + x.shape[-2:])  # one flat batch axis for the layer functions
         for layer in range(self.num_layers):
             d_in = x.shape[-1]
             wi = self.param(f"layer_{layer}_input_kernel", _input_kernel_init, (d_in, 2, 3 * h))
@@ -92,7 +95,7 @@ class BiGRU(nn.Module):
                 x = bigru_layer_vjp(x, wi, bi, wh, bh, self.unroll, self.recompute_gates)
             else:
                 x = bigru_layer(x, wi, bi, wh, bh, self.unroll)
-        return x
+        return x.reshape(lead + x.shape[-2:])
 
 
 def _time_major(xi: jnp.ndarray) -> jnp.ndarray:

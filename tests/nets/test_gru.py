@@ -110,6 +110,18 @@ def test_init_matches_grucell_statistics():
     assert n == sum(v.size for v in jax.tree_util.tree_leaves(ref))
 
 
+def test_leading_batch_axes_like_reference():
+    """Any number of leading batch axes (none included), as flax's nn.RNN accepts."""
+    x = jax.random.normal(jax.random.key(5), (2, 3, 4, 3))
+    ref_params = _random_ref_params(jax.random.key(6), 4, 1, x)
+    fast_params = reference_to_fast(ref_params, 1)
+    ref, fast = jax.jit(BiGRUReference(4, 1).apply), jax.jit(BiGRU(4, 1).apply)
+    for xs in (x, x[0, 0]):
+        y = fast(fast_params, xs)
+        assert y.shape == xs.shape[:-1] + (8,)
+        assert _rel(y, ref(ref_params, xs)) < 1e-5
+
+
 def test_bad_input_raises():
-    with pytest.raises(ConfigError, match="batch, time, features"):
-        BiGRU(4).init(jax.random.key(0), jnp.zeros((3, 4)))
+    with pytest.raises(ConfigError, match="time, features"):
+        BiGRU(4).init(jax.random.key(0), jnp.zeros((3,)))
