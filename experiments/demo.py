@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m opal_jax demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="pointmaze-umaze-diverse")
     p.add_argument("--seeds", default="0,1")
-    p.add_argument("--num-transitions", type=int, default=None, help="default: the preset (30000)")
+    p.add_argument("--num-transitions", type=int, default=None, help="default: the preset (20000)")
     p.add_argument("--dataset", default=None, help="use this file instead of generating/caching one")
     p.add_argument("--results-dir", default="results")
     p.add_argument("--run-dir", default=os.path.join("runs", "demo"))

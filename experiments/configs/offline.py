@@ -27,7 +27,7 @@ _COMMON = {
         finetune_updates=10_000, finetune_batch=256, primitive_lr=3e-4, c=10, latent_dim=8,
         log_every=1000),
     "pointmaze": dict(
-        num_transitions=30_000, eval_episodes=100, eval_every=2_000, num_updates=4_000,
+        num_transitions=20_000, eval_episodes=100, eval_every=2_000, num_updates=4_000,
         batch_size=128, actor_hidden=(128, 128), critic_hidden=(128, 128), discount=0.99,
         pretrain_updates=1_500, pretrain_batch=64, pretrain_hidden=64, pretrain_gru_layers=1,
         finetune_updates=500, finetune_batch=128, primitive_lr=3e-4, c=10, latent_dim=8,
