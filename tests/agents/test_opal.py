@@ -28,50 +28,66 @@ def _batch(seed=0, n=8):
     return jax.tree.map(lambda x: jnp.asarray(x)[:n], w)
 
 
+# Eager flax calls dispatch op by op (slow on the shared CPUs): jit what the tests call.
+_init = jax.jit(opal.init, static_argnums=1)
+_evaluate = jax.jit(opal.evaluate, static_argnums=1)
+
+
 def test_loss_is_nll_plus_beta_kl_and_matches_manual_computation():
-    state = opal.init(jax.random.key(0), CFG, opal.OPALHParams(lr=1e-3, beta=0.37))
+    state = _init(jax.random.key(0), CFG, opal.OPALHParams(lr=1e-3, beta=0.37))
     batch, key = _batch(), jax.random.key(1)
-    loss, m = opal.loss_fn(state.params, CFG, state.hparams, batch, key)
+
+    @jax.jit
+    def both(params, hparams, batch):
+        loss, m = opal.loss_fn(params, CFG, hparams, batch, key)
+        # manual: same z sample, decoder log-probs of every step, analytic KL to the prior
+        mu, log_std = opal.encode(params, CFG, batch.observations, batch.actions, batch.mask)
+        z = mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape)
+        z_seq = jnp.repeat(z[:, None], CFG.c, axis=1)
+        lp = opal.action_log_prob(params, CFG, batch.observations, z_seq, batch.actions)
+        pm, pls = opal.prior(params, CFG, batch.observations[:, 0])
+        kl = jnp.sum(pls - log_std + 0.5 * (jnp.exp(2 * (log_std - pls)) + ((mu - pm) / jnp.exp(pls)) ** 2 - 1), -1)
+        return loss, m, -lp.sum(1).mean(), kl.mean()
+
+    loss, m, nll, kl = both(state.params, state.hparams, batch)
     assert float(loss) == pytest.approx(float(m["nll"] + 0.37 * m["kl"]), rel=1e-5)
-    # manual: same z sample, decoder log-probs of every step, analytic KL to the prior
-    mu, log_std = opal.encode(state.params, CFG, batch.observations, batch.actions, batch.mask)
-    z = mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape)
-    z_seq = jnp.repeat(z[:, None], CFG.c, axis=1)
-    lp = opal.action_log_prob(state.params, CFG, batch.observations, z_seq, batch.actions)
-    assert float(m["nll"]) == pytest.approx(float(-lp.sum(1).mean()), rel=1e-5)
-    pm, pls = opal.prior(state.params, CFG, batch.observations[:, 0])
-    kl = jnp.sum(pls - log_std + 0.5 * (jnp.exp(2 * (log_std - pls)) + ((mu - pm) / jnp.exp(pls)) ** 2 - 1), -1)
-    assert float(m["kl"]) == pytest.approx(float(kl.mean()), rel=1e-4)
+    assert float(m["nll"]) == pytest.approx(float(nll), rel=1e-5)
+    assert float(m["kl"]) == pytest.approx(float(kl), rel=1e-4)
 
 
 def test_masked_steps_do_not_count():
-    state = opal.init(jax.random.key(0), CFG)
+    state = _init(jax.random.key(0), CFG)
     batch = _batch()
     mask = batch.mask.at[:, 2].set(0.0).at[0, 1].set(0.0)
     masked = batch.replace(mask=mask)
     garbage = masked.replace(actions=masked.actions.at[:, 2].set(0.99).at[0, 1].set(-1.0),
                              observations=masked.observations.at[:, 2].set(50.0))
-    a = opal.evaluate(state, CFG, masked)
-    b = opal.evaluate(state, CFG, garbage)
+    a = _evaluate(state, CFG, masked)
+    b = _evaluate(state, CFG, garbage)
     for k in ("nll", "kl"):
         assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-6, abs=1e-6)
+
     # the NLL is the sum over real steps only
-    mu, _ = opal.encode(state.params, CFG, batch.observations, batch.actions, mask)
-    lp = opal.action_log_prob(state.params, CFG, batch.observations, jnp.repeat(mu[:, None], 3, 1), batch.actions)
+    @jax.jit
+    def log_probs(params):
+        mu, _ = opal.encode(params, CFG, batch.observations, batch.actions, mask)
+        return opal.action_log_prob(params, CFG, batch.observations, jnp.repeat(mu[:, None], 3, 1), batch.actions)
+
+    lp = log_probs(state.params)
     assert float(a["nll"]) == pytest.approx(float(-(lp * mask).sum(1).mean()), rel=1e-5)
     assert float(a["nll_per_step"]) == pytest.approx(float(-(lp * mask).sum() / mask.sum()), rel=1e-5)
 
 
 def test_update_reduces_loss_and_lr_is_a_traced_leaf():
     batch = _batch()
-    states = jax.vmap(lambda k, lr: opal.init(k, CFG, opal.OPALHParams(lr=lr, beta=0.1)))(
+    states = jax.jit(jax.vmap(lambda k, lr: opal.init(k, CFG, opal.OPALHParams(lr=lr, beta=0.1))))(
         jax.random.split(jax.random.key(0), 2), jnp.asarray([0.0, 3e-3]))
     step = jax.jit(jax.vmap(lambda s, k: opal.update(s, batch, k, CFG)))
     first = None
     for i in range(60):
         states, m = step(states, jax.random.split(jax.random.key(i), 2))
         first = m["loss"] if first is None else first
-    before = jax.vmap(lambda k: opal.init(k, CFG))(jax.random.split(jax.random.key(0), 2))
+    before = jax.jit(jax.vmap(lambda k: opal.init(k, CFG)))(jax.random.split(jax.random.key(0), 2))
     chex_equal = jax.tree.map(lambda a, b: np.array_equal(a[0], b[0]), states.params, before.params)
     assert all(jax.tree.leaves(chex_equal))  # lr = 0 leaves run 0 untouched
     assert float(m["loss"][1]) < float(first[1]) - 1.0  # lr 3e-3 run fits the batch
@@ -82,7 +98,7 @@ def test_autoregressive_and_tanh_variants_train_finite():
     batch = _batch()
     for cfg in (opal.OPALConfig(**{**CFG.__dict__, "autoregressive": True}),
                 opal.OPALConfig(**{**CFG.__dict__, "action_dist": "tanh", "grad_clip": 1.0})):
-        state = opal.init(jax.random.key(0), cfg)
+        state = _init(jax.random.key(0), cfg)
         batch_b = batch.replace(actions=batch.actions.at[:, 0, 0].set(1.0))  # saturated action
         state, m = jax.jit(opal.update, static_argnums=3)(state, batch_b, jax.random.key(1), cfg)
         assert all(np.isfinite(float(v)) for v in m.values())
@@ -116,9 +132,9 @@ def test_bad_config_and_batch_raise_clear_errors():
         opal.OPALConfig(obs_dim=3, act_dim=2, action_dist="beta")
     with pytest.raises(ConfigError, match="action_low"):
         opal.OPALConfig(obs_dim=3, act_dim=2, action_low=(-1.0,))
-    state = opal.init(jax.random.key(0), CFG)
+    state = _init(jax.random.key(0), CFG)
     with pytest.raises(ConfigError, match="obs_dim=3"):
-        opal.evaluate(state, CFG, _batch().replace(observations=jnp.zeros((8, 3, 5))))
+        _evaluate(state, CFG, _batch().replace(observations=jnp.zeros((8, 3, 5))))
 
 
 # ------------------------------------------------------------------ through train/loop.py
@@ -143,10 +159,19 @@ def _run(seeds, num_steps=20, run_dir=None, log_every=5):
                  run_dir=run_dir)
 
 
-def test_vmapped_seeds_equal_solo_runs_and_compile_once():
+SEEDS = [0, 1, 2, 3]
+
+
+@pytest.fixture(scope="module")
+def sweep():
     TRACES["n"] = 0
-    sweep = _run([0, 1, 2, 3])
-    assert TRACES["n"] == 1  # 4 chunks of 5 updates, 4 seeds: one trace
+    result = _run(SEEDS)
+    result.traces = TRACES["n"]
+    return result
+
+
+def test_vmapped_seeds_equal_solo_runs_and_compile_once(sweep):
+    assert sweep.traces == 1  # 4 chunks of 5 updates, 4 seeds: one trace
     solo = _run([2])
     a, b = unstack(sweep.state, 2).params, unstack(solo.state, 0).params
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=2e-5, atol=2e-6), a, b)
@@ -154,13 +179,12 @@ def test_vmapped_seeds_equal_solo_runs_and_compile_once():
     assert not np.allclose(p0["prior"]["head"]["mean"]["kernel"], p1["prior"]["head"]["mean"]["kernel"])
 
 
-def test_resume_equals_uninterrupted_run(tmp_path):
-    full = _run([0, 1], num_steps=20)
+def test_resume_equals_uninterrupted_run(tmp_path, sweep):
     run_dir = str(tmp_path / "run")
-    first = _run([0, 1], num_steps=10, run_dir=run_dir)
+    first = _run(SEEDS, num_steps=10, run_dir=run_dir)
     assert first.resumed_from == 0
-    second = _run([0, 1], num_steps=20, run_dir=run_dir)
+    second = _run(SEEDS, num_steps=20, run_dir=run_dir)
     assert second.resumed_from == 10
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)),
-                 second.state.params, full.state.params)
+                 second.state.params, sweep.state.params)
     assert int(second.state.step[0]) == 20
