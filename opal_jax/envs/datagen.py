@@ -21,12 +21,11 @@ the data do not depend on how many envs run in parallel or on the chunk size.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import os
 import time
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -58,7 +57,7 @@ class CollectConfig:
     run as one round on a GPU)."""
     chunk: int = 100
     """env steps per jitted lax.scan call (one progress-bar tick)."""
-    terminals: str = "goal"
+    terminals: Literal["goal", "none"] = "goal"
     """'goal': terminal where the reward is 1 (SPEC); 'none': no terminals."""
     out: str | None = None
     """output file (default data/<dataset name>.hdf5); a .png picture is written beside it."""
@@ -116,7 +115,7 @@ def _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg: Colle
 
 def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=None, controller_params=None,
             action_noise: float = 0.2, episode_length: int = 1000, num_envs: int = 1000, chunk: int = 100,
-            terminals: str = "goal", progress: bool = True):
+            terminals: Literal["goal", "none"] = "goal", progress: bool = True):
     """Collect a diverse dataset -> (Dataset, metadata dict). See the module docstring."""
     from opal_jax.data import Dataset
 
@@ -183,16 +182,10 @@ def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=No
 
 
 def _parse(argv: list[str]) -> CollectConfig:
-    p = argparse.ArgumentParser(prog="python -m opal_jax data generate",
-                                description="collect a D4RL-style diverse maze dataset (D4RL-layout HDF5)")
-    for f in dataclasses.fields(CollectConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            typ = int if f.type in ("int", int) else float if f.type in ("float", float) else str
-            p.add_argument(flag, type=typ, default=f.default)
-    return CollectConfig(**vars(p.parse_args(argv)))
+    import tyro
+
+    return tyro.cli(CollectConfig, args=argv, prog="python -m opal_jax data generate",
+                    description="Collect a D4RL-style diverse maze dataset (D4RL-layout HDF5 + picture).")
 
 
 def main(argv: list[str]) -> int:
