@@ -26,6 +26,7 @@ import dataclasses
 import functools
 import json
 import os
+import shlex
 import time
 from typing import Any
 
@@ -70,12 +71,35 @@ def device_name() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
+def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, horizon: int | None = None,
+                        init_carry=None, key_offset: int = 1_000_003):
+    """-> fn(stacked_params) -> success rate per seed: every seed's episodes in one vmapped jit
+    (envs/eval.py's evaluator; seed s always sees the same episodes, key_offset + s)."""
+    from opal_jax.envs import eval as E
+
+    run = E.make_evaluator(env, policy, num_episodes, horizon=horizon, init_carry=init_carry, num_trajectories=1)
+    keys = jnp.stack([jax.random.PRNGKey(key_offset + s) for s in seeds])
+    vrun = jax.jit(jax.vmap(lambda p, k: run(p, k)["success"]))
+
+    def evaluate(stacked_params) -> list[float]:
+        success = np.asarray(jax.device_get(vrun(stacked_params, keys))) > 0
+        return [float(x) for x in success.mean(axis=1)]
+
+    return evaluate
+
+
 def write_results(out_dir: str, env: str, method: str, payload: dict) -> str:
-    """results/<env>/<method>.json. Every file has env, method, seeds, `final_success` (one
-    success rate per seed, in [0, 1]), `curves` (x values and per-seed y values), `config`,
-    `wall_clock_s` and `device`; the rest is method-specific."""
+    """results/<env>/<method>.json, the layout experiments/offline.py writes and
+    experiments/table.py reads: env, tag (= the file name), method, seeds, `final_success` (one
+    success rate per seed, in [0, 1]) with its mean/std, `curves` ({'step': x values,
+    'success': per-seed lists}), eval_episodes, config, command, wall_clock_s and device; the
+    rest is experiment-specific."""
     path = os.path.join(out_dir, env, f"{method}.json")
     os.makedirs(os.path.dirname(path), exist_ok=True)
+    success = np.asarray(payload["final_success"], float)
+    payload = {"env": env, "tag": method, **payload, "final_success_mean": float(success.mean()),
+               "final_success_std": float(success.std()),
+               "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
     with open(path, "w") as f:
         json.dump(payload, f, indent=1, default=_json_default)
     return path
@@ -91,14 +115,27 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
-def load_dataset_for(env: str, path: str | None):
+def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed: int = 0,
+                     progress: bool = True):
+    """The undirected dataset: `path` (default data/<env>-diverse.hdf5) if it exists, else, with
+    `num_transitions > 0`, collected here by `envs/datagen.py` (and written to `path` if given)."""
     from opal_jax.data import load_dataset
 
-    path = path or os.path.join("data", f"{dataset_env_name(env)}.hdf5")
-    if not os.path.exists(path):
-        raise ConfigError(f"dataset {path} not found: generate it first, e.g. "
-                          f"`python -m opal_jax data generate --env {dataset_env_name(env)}`, or pass --dataset")
-    return load_dataset(path)
+    default = os.path.join("data", f"{dataset_env_name(env)}.hdf5")
+    if os.path.exists(path or default):
+        return load_dataset(path or default)
+    if num_transitions > 0:
+        from opal_jax.envs.datagen import collect
+
+        print(f"[data] collecting {num_transitions} transitions of {dataset_env_name(env)} (seed {seed})")
+        ds, meta = collect(dataset_env_name(env), int(num_transitions), seed, progress=progress)
+        if path:
+            from opal_jax.data import write_d4rl
+
+            write_d4rl(ds, path, metadata=meta)
+        return ds
+    raise ConfigError(f"dataset {path or default} not found: pass --num-transitions N to collect it here, "
+                      f"or generate it first (`python -m opal_jax data generate --env {dataset_env_name(env)}`)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,18 +160,16 @@ def get_primitives(settings: PrimitiveSettings, dataset_fn, progress: bool = Tru
         prim = Primitives.load(settings.path)
         print(f"[primitives] loaded {settings.path} (c={prim.c}, dim z={prim.latent_dim})")
         return prim
-    from opal_jax.agents import opal
-    from opal_jax.train.loop import TrainConfig, train, unstack
+    from opal_jax.train.pretrain import PretrainConfig, pretrain
 
     ds = dataset_fn()
-    cfg = opal.OPALConfig(obs_dim=ds.obs_dim, act_dim=ds.action_dim, c=settings.c, latent_dim=settings.latent_dim,
-                          hidden=settings.hidden, gru_layers=settings.gru_layers, batch_size=settings.batch_size)
-    data = ds.to_device(settings.c)
     print(f"[primitives] pre-training OPAL on {ds} for {settings.steps} updates")
-    res = train(lambda k: opal.init(k, cfg), opal.make_step_fn(cfg), data,
-                TrainConfig(num_steps=settings.steps, log_every=min(500, max(1, settings.steps)),
-                            progress=progress, desc="opal"), seeds=[settings.seed])
-    prim = Primitives.from_state(unstack(res.state, 0), cfg)
+    pc = PretrainConfig(num_updates=settings.steps, batch_size=settings.batch_size, hidden=settings.hidden,
+                        gru_layers=settings.gru_layers, c=settings.c, latent_dim=settings.latent_dim,
+                        log_every=max(1, min(500, settings.steps)), eval_every=0,
+                        checkpoint_every=max(settings.steps, 1), plots=False, progress=progress)
+    prim = pretrain(ds, pc, seeds=[settings.seed])
+    prim = prim[0] if isinstance(prim, list) else prim
     prim.save(settings.path)
     print(f"[primitives] saved {settings.path}")
     return prim
@@ -313,6 +348,10 @@ class ImitationConfig:
     """Which of bc_opal, bc_pretrained, bc to run."""
     dataset: str | None = None
     """Undirected dataset (default data/<env>-diverse.hdf5): primitives and the BC pre-training."""
+    num_transitions: int = 0
+    """If the dataset file is missing, collect this many transitions here (envs/datagen.py)."""
+    data_seed: int = 0
+    """Seed of that collection."""
     primitives: str | None = None
     """Saved Primitives directory (default runs/<env>/primitives); pre-trained there if missing."""
     c: int = 10
@@ -373,14 +412,13 @@ def _bc_policy(net):
     return policy
 
 
-def run(cfg: ImitationConfig) -> dict[str, str]:
+def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     from opal_jax import primitives as P
     from opal_jax.data import Dataset
-    from opal_jax.envs import eval as E
     from opal_jax.envs.hierarchical import HierarchicalParams, hierarchical_policy
     from opal_jax.envs.planner import get_planner
     from opal_jax.envs.registry import make_controller, parse_name
-    from opal_jax.train.loop import TrainConfig, train, unstack
+    from opal_jax.train.loop import TrainConfig, train
 
     seeds = parse_seeds(cfg.seeds)
     spec = parse_name(cfg.env)
@@ -400,21 +438,19 @@ def run(cfg: ImitationConfig) -> dict[str, str]:
 
     def dataset():
         if "ds" not in dataset_cache:
-            dataset_cache["ds"] = load_dataset_for(cfg.env, cfg.dataset)
+            dataset_cache["ds"] = load_dataset_for(cfg.env, cfg.dataset, cfg.num_transitions, cfg.data_seed,
+                                                   cfg.progress)
         return dataset_cache["ds"]
 
-    def evaluate_all(policy, params_of, init_carry=None):
-        rates = []
-        for i, seed in enumerate(seeds):
-            out = E.evaluate(env, policy, params_of(i), jax.random.PRNGKey(1_000_003 + seed),
-                             cfg.eval_episodes, init_carry=init_carry, horizon=cfg.eval_horizon)
-            rates.append(out["success_rate"])
-        return rates
+    def evaluate_all(policy, stacked_params, init_carry=None):
+        return make_seed_evaluator(env, policy, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
+                                   init_carry=init_carry)(stacked_params)
 
     def log_every(n):
         return max(1, min(500, n))
 
-    common = {"env": env_id, "seeds": seeds, "num_demos": cfg.num_demos, "demo_lengths": lengths,
+    common = {"env": env_id, "seeds": seeds, "eval_episodes": cfg.eval_episodes,
+              "command": "python -m opal_jax imitation " + " ".join(shlex.quote(a) for a in (argv or [])), "num_demos": cfg.num_demos, "demo_lengths": lengths,
               "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name()}
     written = {}
     demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
@@ -435,11 +471,11 @@ def run(cfg: ImitationConfig) -> dict[str, str]:
         res = train(init_fn, step_fn, data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                           progress=cfg.progress, desc="bc_opal"), seeds)
         task_fn = lambda p, obs, k: net.apply(p, obs).mode()
-        decode_fn = lambda pr, obs, zz, k: P.decode(pr, obs, zz)
+        # the policy's primitive params are the (per-seed) fine-tuned decoder; the rest of prim is shared
+        decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
         hp = hierarchical_policy(task_fn, decode_fn, c)
-        rates = evaluate_all(hp, lambda i: HierarchicalParams(
-            unstack(res.state, i).task.params, P.with_decoder_params(prim, unstack(res.state, i).decoder)),
-            init_carry=hp.init(prim.latent_dim))
+        rates = evaluate_all(hp, HierarchicalParams(res.state.task.params, res.state.decoder),
+                             init_carry=hp.init(prim.latent_dim))
         written["bc_opal"] = write_results(cfg.out, env_id, "bc_opal", {
             **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
@@ -461,7 +497,7 @@ def run(cfg: ImitationConfig) -> dict[str, str]:
             state = jax.vmap(lambda s: s.replace(opt_state=_adam(cfg.lr).init(s.params)))(state)
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
-        rates = evaluate_all(_bc_policy(net), lambda i: unstack(res.state, i).params)
+        rates = evaluate_all(_bc_policy(net), res.state.params)
         written[method] = write_results(cfg.out, env_id, method, {
             **common, "method": method, "final_success": rates,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
@@ -474,5 +510,5 @@ def main(argv: list[str]) -> int:
     import tyro
 
     cfg = tyro.cli(ImitationConfig, args=argv)
-    run(cfg)
+    run(cfg, argv)
     return 0

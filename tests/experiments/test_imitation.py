@@ -83,13 +83,15 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
     path = str(tmp_path / "umaze.hdf5")
     write_d4rl(Dataset.from_episodes(demos), path)
     out = tmp_path / "results"
-    argv = ["--env", "pointmaze-umaze", "--num-demos", "2", "--seeds", "0,1", "--dataset", path,
+    # bc_pretrained runs the code of bc too (BC on the demos), after the pre-training phase
+    argv = ["--env", "pointmaze-umaze", "--num-demos", "2", "--seeds", "0,1", "--methods", "bc_opal,bc_pretrained",
+            "--dataset", path,
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--no-progress"]
     assert imitation.main(argv) == 0
-    for method in ("bc_opal", "bc_pretrained", "bc"):
+    for method in ("bc_opal", "bc_pretrained"):
         res = json.loads((out / "pointmaze-umaze-diverse" / f"{method}.json").read_text())
         assert res["method"] == method and res["seeds"] == [0, 1]
         assert len(res["final_success"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success"])
