@@ -113,7 +113,12 @@ def action_bounds(dataset) -> tuple[Any, Any]:
 def _val_batch(val_ds, c: int, max_windows: int):
     from opal_jax.data.windows import all_windows, window_starts
 
-    starts = window_starts(val_ds, c)
+    try:
+        starts = window_starts(val_ds, c)
+    except DatasetError as e:
+        raise DatasetError(f"the held-out episodes have no window of length c={c} ({e}); raise "
+                           "--val-fraction, change --split-seed or pass --val-fraction 0",
+                           source=val_ds.source, field="episodes") from e
     if starts.size > max_windows:
         starts = starts[np.linspace(0, starts.size - 1, max_windows).round().astype(np.int64)]
     return jax.tree.map(jnp.asarray, all_windows(val_ds, c, starts=starts))
@@ -122,11 +127,11 @@ def _val_batch(val_ds, c: int, max_windows: int):
 def make_eval_fn(cfg: opal.OPALConfig, val_batch):
     """eval_fn(stacked_state, step) -> {'val_nll', 'val_kl', 'val_nll_per_step'}, each (runs,)."""
     @jax.jit
-    def run(params):
-        return jax.vmap(lambda p: opal.evaluate(p, cfg, val_batch))(params)
+    def run(params, batch):
+        return jax.vmap(lambda p: opal.evaluate(p, cfg, batch))(params)
 
     def eval_fn(state, step):
-        m = run(state.params)
+        m = run(state.params, val_batch)
         return {"val_nll": m["nll"], "val_kl": m["kl"], "val_nll_per_step": m["nll_per_step"]}
 
     return eval_fn
@@ -227,7 +232,7 @@ def _write_outputs(config: PretrainConfig, prims, seeds, result, val_batch) -> N
         for prim, seed in zip(prims, seeds):
             plot_latents(prim, val_batch, os.path.join(config.run_dir, f"latents_seed_{seed}.png"),
                          xy_dims=config.xy_dims)
-            plot_decoded_rollouts(prim, val_batch.observations[0, 0],
+            plot_decoded_rollouts(prim, val_batch,
                                   os.path.join(config.run_dir, f"decoded_seed_{seed}.png"),
                                   key=jax.random.key(seed), xy_dims=config.xy_dims)
 

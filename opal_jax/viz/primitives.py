@@ -3,11 +3,12 @@
 * `plot_latents`: posterior means of held-out windows, projected to 2-D by PCA and coloured by
   the direction of the window's xy displacement (hue = angle). If the encoder captured
   behaviour, nearby hues (similar headings) lie together.
-* `plot_decoded_rollouts`: a few latents (prior samples at one start state, plus the prior mean)
-  decoded from that state. Without an environment there are no dynamics: the state is held at the
-  start state and the c decoded actions are plotted per dimension (an open-loop, dynamics-free
-  proxy). With `env` (brax-style `reset`/`step`, see docs/DESIGN.md) the decoder acts closed-loop
-  in the environment from its reset state and the xy paths are drawn.
+* `plot_decoded_rollouts`: a few latents (a held-out window's posterior mean, the prior mean and
+  prior samples at its start state) decoded from that state. Without an environment there are no
+  dynamics: the decoder is evaluated along the window's recorded states and its actions are
+  plotted per dimension beside the recorded ones (a dynamics-free proxy). With `env` (brax-style
+  `reset`/`step`, see docs/DESIGN.md) the decoder acts closed-loop in the environment from its
+  reset state and the xy paths are drawn.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ def plot_latents(prim: P.Primitives, windows, path: str, xy_dims=(0, 1), max_poi
     n = np.asarray(windows.observations).shape[0]
     take = np.linspace(0, n - 1, min(n, max_points)).round().astype(np.int64)
     w = jax.tree.map(lambda x: None if x is None else jnp.asarray(x)[take], windows)
-    z = np.asarray(jax.jit(lambda o, a, m: P.encode(prim, o, a, m))(w.observations, w.actions, w.mask))
+    # prim is an argument, not a closure: closed-over params become constants XLA tries to fold
+    z = np.asarray(jax.jit(P.encode)(prim, w.observations, w.actions, w.mask))
     proj, var = pca_2d(z)
     angle = displacement_angle(w, xy_dims)
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
@@ -91,53 +93,63 @@ def rollout_in_env(prim: P.Primitives, env, z, key: jax.Array, num_primitives: i
     state0 = env.reset(key)
     steps = num_primitives * prim.c
 
-    def one(zk):
+    def one(p, zk):
         def body(s, _):
-            s = env.step(s, P.decode(prim, s.obs, zk))
+            s = env.step(s, P.decode(p, s.obs, zk))
             return s, s.obs[jnp.asarray([i, j])]
         _, xy = jax.lax.scan(body, state0, None, length=steps)
         return jnp.concatenate([state0.obs[jnp.asarray([i, j])][None], xy], 0)
 
-    return np.asarray(jax.jit(jax.vmap(one))(z))
+    return np.asarray(jax.jit(jax.vmap(one, in_axes=(None, 0)))(prim, z))
 
 
-def plot_decoded_rollouts(prim: P.Primitives, start_obs, path: str, *, key: jax.Array,
+def plot_decoded_rollouts(prim: P.Primitives, windows, path: str, *, key: jax.Array, index: int = 0,
                           num_latents: int = 6, env=None, num_primitives: int = 3, xy_dims=(0, 1)) -> str:
-    """Decode `num_latents` latents (prior mean + prior samples at `start_obs`); see module doc."""
+    """Decode a few latents from the start state of held-out window `index` of `windows`.
+
+    Latents: the window's own posterior mean, the prior mean rho(.|s0) and prior samples.
+    Without `env` there are no dynamics, so the decoder is evaluated along the window's recorded
+    states (a dynamics-free proxy: how the latents would act in those states), next to the
+    recorded actions. With `env`, each latent acts closed-loop from the env's reset state."""
     plt = _pyplot()
-    start_obs = jnp.asarray(start_obs)
-    mu, log_std = P.prior(prim, start_obs)
-    eps = jax.random.normal(key, (num_latents - 1, mu.shape[-1]))
-    z = jnp.concatenate([mu[None], mu + jnp.exp(log_std) * eps], 0)
-    colors = plt.cm.tab10(np.arange(num_latents) % 10)
+    obs_seq = jnp.asarray(windows.observations[index])
+    act_seq = jnp.asarray(windows.actions[index])
+    mask = jnp.asarray(windows.mask[index])
+    z_post = P.encode(prim, obs_seq[None], act_seq[None], mask[None])[0]
+    mu, log_std = P.prior(prim, obs_seq[0])
+    eps = jax.random.normal(key, (max(num_latents - 2, 0), mu.shape[-1]))
+    z = jnp.concatenate([z_post[None], mu[None], mu + jnp.exp(log_std) * eps], 0)[:num_latents]
+    labels = ["posterior mean of this window", "prior mean"] + [f"prior sample {n}" for n in range(1, num_latents)]
+    colors = plt.cm.tab10(np.arange(len(z)) % 10)
     if env is None:
-        acts = decoded_actions(prim, start_obs, z)
+        acts = np.asarray(jax.vmap(lambda zz: P.decode(prim, obs_seq, jnp.broadcast_to(zz, (prim.c, zz.shape[-1]))))(z))
         da = acts.shape[-1]
         cols = min(da, 4)
         rows = -(-da // cols)
-        fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+        fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.8 * rows), squeeze=False)
+        steps = np.arange(prim.c)
         for d in range(rows * cols):
             ax = axes[d // cols][d % cols]
             if d >= da:
                 ax.axis("off")
                 continue
-            for n in range(num_latents):
-                ax.plot(np.arange(prim.c), acts[n, :, d], color=colors[n], marker=".",
-                        label="prior mean" if n == 0 else f"prior sample {n}")
+            ax.plot(steps, np.asarray(act_seq)[:, d], color="k", lw=2.5, alpha=0.5, label="recorded action")
+            for n in range(len(z)):
+                ax.plot(steps, acts[n, :, d], color=colors[n], marker=".", label=labels[n])
             ax.set_title(f"action dim {d}")
             ax.set_xlabel("step in window")
         axes[0][0].legend(fontsize=6)
-        fig.suptitle("decoded actions from one start state (state held fixed: no dynamics)")
+        fig.suptitle("decoded actions along one held-out window's recorded states (no dynamics model)",
+                     fontsize=9)
     else:
         xy = rollout_in_env(prim, env, z, key, num_primitives, xy_dims)
         fig, ax = plt.subplots(figsize=(5, 5))
-        for n in range(num_latents):
-            ax.plot(xy[n, :, 0], xy[n, :, 1], color=colors[n], marker=".", ms=3,
-                    label="prior mean" if n == 0 else f"prior sample {n}")
+        for n in range(len(z)):
+            ax.plot(xy[n, :, 0], xy[n, :, 1], color=colors[n], marker=".", ms=3, label=labels[n])
         ax.plot(xy[0, 0, 0], xy[0, 0, 1], "k*", ms=12)
         ax.set_aspect("equal")
         ax.legend(fontsize=6)
-        ax.set_title(f"decoder in the env: each latent held {num_primitives} x c={prim.c} steps")
+        ax.set_title(f"decoder in the env: each latent held {num_primitives} x c={prim.c} steps", fontsize=9)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -7,6 +7,7 @@ from flax import struct
 
 from opal_jax import primitives as P
 from opal_jax.agents import opal
+from opal_jax.data import WindowBatch
 from opal_jax.viz import pca_2d
 from opal_jax.viz.primitives import decoded_actions, displacement_angle, plot_decoded_rollouts, rollout_in_env
 
@@ -59,7 +60,9 @@ def test_rollout_in_env_integrates_decoded_actions(tmp_path):
     acts = decoded_actions(prim, jnp.asarray([1.0, -2.0]), z)
     assert acts.shape == (5, 3, 2)
     np.testing.assert_allclose(acts[:, 0], steps[:, 0], atol=1e-6)  # same state, same z
+    windows = WindowBatch(observations=jnp.zeros((2, 3, 2)), actions=jnp.zeros((2, 3, 2)), rewards=jnp.zeros((2, 3)),
+                          terminals=jnp.zeros((2, 3), bool), mask=jnp.ones((2, 3)), next_observation=jnp.zeros((2, 2)))
     for env in (None, _PointEnv()):
-        path = plot_decoded_rollouts(prim, jnp.asarray([1.0, -2.0]), str(tmp_path / f"r{env is None}.png"),
-                                     key=jax.random.key(3), env=env, num_latents=3)
+        path = plot_decoded_rollouts(prim, windows, str(tmp_path / f"r{env is None}.png"),
+                                     key=jax.random.key(3), env=env, num_latents=4)
         assert (tmp_path / f"r{env is None}.png").stat().st_size > 1000, path
