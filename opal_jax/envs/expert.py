@@ -1,0 +1,336 @@
+"""The ant's goal-reaching controller: PPO in an open arena, then the planner in the maze.
+
+`python -m opal_jax expert` (`make expert`) trains it on MJX (GPU), evaluates it with the BFS
+planner in the medium maze (random start and goal cells, 1000-step episodes), and writes
+`opal_jax/envs/assets/ant_controller.msgpack` (weights) + `ant_controller.json` (command, card,
+wall-clock, success rate). `load_controller()` gives datagen / eval the committed controller.
+
+Controller input (SPEC §5): the 27-d body state (the observation without xy) and the vector
+from the torso to the waypoint. Before the network it is made heading-invariant: the vector and
+the torso's world-frame linear velocity are rotated into the torso's yaw frame, and the yaw is
+taken out of the orientation quaternion (MuJoCo's free-joint angular velocity is already in the
+body frame). The vector is clipped to `MAX_TARGET` metres: beyond that only its direction
+matters. So one policy walks toward any direction from any heading.
+
+Training task (open arena, no walls): the target is drawn at U(0.5, 6) m in a uniformly random
+direction from the ant; reward = progress toward it per second (m/s), +1 when it is within 0.5
+(then a new target is drawn), a small control cost, and the episode ends if the ant flips.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from opal_jax.agents import ppo
+from opal_jax.envs import antmaze
+from opal_jax.envs.core import EnvState, MjxEnv, wrap_for_training
+from opal_jax.errors import ConfigError
+
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+WEIGHTS = os.path.join(ASSETS, "ant_controller.msgpack")
+RESULTS = os.path.join(ASSETS, "ant_controller.json")
+MAX_TARGET = 5.0
+FEATURE_SIZE = 29  # 27 body + 2 target, heading-invariant
+TARGET_RANGE = (0.5, 6.0)
+REACH_RADIUS = 0.5
+
+
+# --------------------------------------------------------------------------------- features
+
+
+def _yaw(quat):
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def controller_features(obs: jax.Array, waypoint: jax.Array) -> jax.Array:
+    """(29,) AntMaze obs + (2,) waypoint -> (29,) heading-invariant controller input."""
+    qpos, qvel = obs[..., :15], obs[..., 15:]
+    yaw = _yaw(qpos[..., 3:7])
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+
+    def to_heading(v):  # world xy -> torso yaw frame
+        return jnp.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+    # q_local = conj(q_yaw) * q with q_yaw = (cos(yaw/2), 0, 0, sin(yaw/2))
+    ch, sh = jnp.cos(yaw / 2), jnp.sin(yaw / 2)
+    w, x, y, z = (qpos[..., k] for k in range(3, 7))
+    q_local = jnp.stack([ch * w + sh * z, ch * x + sh * y, ch * y - sh * x, ch * z - sh * w], -1)
+    # q and -q are the same rotation: pick w >= 0 so equal poses give equal inputs
+    q_local = q_local * jnp.where(q_local[..., :1] < 0, -1.0, 1.0)
+    target = to_heading(waypoint - qpos[..., :2])
+    norm = jnp.linalg.norm(target, axis=-1, keepdims=True)
+    target = target * jnp.minimum(1.0, MAX_TARGET / jnp.maximum(norm, 1e-6))
+    return jnp.concatenate([qpos[..., 2:3], q_local, qpos[..., 7:15], to_heading(qvel[..., 0:2]), qvel[..., 2:14],
+                            target], -1)
+
+
+# ------------------------------------------------------------------------------ arena env
+
+
+class AntGoalArena(MjxEnv):
+    """Our ant on the floor without walls, rewarded for progress toward random targets.
+
+    obs = `controller_features(antmaze obs, target)`; `info['target']` (2,), `info['ant_obs']`
+    the 29-d AntMaze observation.
+    """
+
+    def __init__(self, physics: antmaze.PhysicsConfig = antmaze.PhysicsConfig(), ctrl_cost: float = 0.01,
+                 reach_bonus: float = 1.0):
+        super().__init__(antmaze.build_mjcf(None, physics), antmaze.FRAME_SKIP)
+        self.ctrl_cost = float(ctrl_cost)
+        self.reach_bonus = float(reach_bonus)
+
+    def _target(self, key, xy):
+        k_d, k_a = jax.random.split(key)
+        d = jax.random.uniform(k_d, (), minval=TARGET_RANGE[0], maxval=TARGET_RANGE[1])
+        a = jax.random.uniform(k_a, (), maxval=2 * jnp.pi)
+        return xy + d * jnp.stack([jnp.cos(a), jnp.sin(a)])
+
+    def reset(self, key):
+        k_init, k_target, k_next = jax.random.split(key, 3)
+        qpos, qvel = antmaze.init_qpos_qvel(k_init, jnp.zeros(2))
+        data = self.pipeline_init(qpos, qvel)
+        ant_obs = antmaze.observation(data.qpos, data.qvel)
+        target = self._target(k_target, data.qpos[:2])
+        zero = jnp.zeros((), jnp.float32)
+        return EnvState(data=data, obs=controller_features(ant_obs, target), reward=zero, done=zero,
+                        metrics={"progress": zero, "reached": zero},
+                        info={"target": target, "target_key": k_next})
+
+    def step(self, state, action):
+        data0 = state.data
+        data = self.pipeline_step(data0, jnp.clip(action, -1.0, 1.0))
+        target = state.info["target"]
+        before = jnp.linalg.norm(target - data0.qpos[:2])
+        after = jnp.linalg.norm(target - data.qpos[:2])
+        progress = (before - after) / self.dt
+        reached = (after <= REACH_RADIUS).astype(jnp.float32)
+        up = 1 - 2 * (data.qpos[4] ** 2 + data.qpos[5] ** 2)  # z of the torso's z axis
+        flipped = ((up < 0.0) | (data.qpos[2] < 0.2)).astype(jnp.float32)
+        reward = progress + self.reach_bonus * reached - self.ctrl_cost * jnp.sum(jnp.clip(action, -1, 1) ** 2)
+        k_new, k_next = jax.random.split(state.info["target_key"])
+        target = jnp.where(reached > 0, self._target(k_new, data.qpos[:2]), target)
+        ant_obs = antmaze.observation(data.qpos, data.qvel)
+        return state.replace(data=data, obs=controller_features(ant_obs, target), reward=reward.astype(jnp.float32),
+                             done=flipped, metrics={"progress": progress, "reached": reached},
+                             info={**state.info, "target": target, "target_key": k_next})
+
+
+# ------------------------------------------------------------------------------ controller
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    """`controller(params, obs, waypoint, key) -> action`: the PPO policy's mean on the
+    heading-invariant features. params = (policy_params, obs_stats)."""
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+
+    def __call__(self, params, obs, waypoint, key):
+        del key
+        policy_params, stats = params
+        net = ppo.GaussianPolicy(antmaze.ACTION_SIZE, tuple(self.hidden_sizes), 0.0)
+        mean, _ = net.apply(policy_params, stats.normalize(controller_features(obs, waypoint)))
+        return jnp.clip(mean, -1.0, 1.0)
+
+
+def _template(hidden_sizes) -> dict:
+    net = ppo.GaussianPolicy(antmaze.ACTION_SIZE, tuple(hidden_sizes), 0.0)
+    return {"policy": net.init(jax.random.PRNGKey(0), jnp.zeros((1, FEATURE_SIZE))),
+            "obs_stats": ppo.RunningStats.create(FEATURE_SIZE)}
+
+
+def save_controller(path: str, policy_params, obs_stats, hidden_sizes) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    blob = {"policy": jax.device_get(policy_params), "obs_stats": jax.device_get(obs_stats),
+            "hidden_sizes": list(hidden_sizes)}
+    with open(path, "wb") as f:
+        f.write(serialization.msgpack_serialize(serialization.to_state_dict(blob)))
+
+
+def load_controller(maze: str | None = None, path: str = WEIGHTS) -> tuple[Controller, Any]:
+    """(Controller, params) from the committed weights (the maze does not matter: one
+    controller for every maze)."""
+    del maze
+    if not os.path.exists(path):
+        raise ConfigError(f"{path}: no trained ant controller; run `make expert` (GPU) first")
+    with open(path, "rb") as f:
+        raw = serialization.msgpack_restore(f.read())
+    hidden = tuple(int(h) for h in (raw["hidden_sizes"].values() if isinstance(raw["hidden_sizes"], dict)
+                                    else raw["hidden_sizes"]))
+    tmpl = _template(hidden)
+    params = serialization.from_state_dict(tmpl, {"policy": raw["policy"], "obs_stats": raw["obs_stats"]})
+    return Controller(hidden), (params["policy"], params["obs_stats"])
+
+
+# ---------------------------------------------------------------------------- evaluation
+
+
+class RandomGoalAntMaze(antmaze.AntMaze):
+    """AntMaze with a random start cell and a random goal cell (+ U[0, 1)^2), the 'diverse'
+    data task: what the controller + planner must solve."""
+
+    def sample_goal(self, key):
+        from opal_jax.envs import maps
+
+        cell_xy = self._free_xy[jax.random.randint(key, (), 0, self._free_xy.shape[0])]
+        return cell_xy + jax.random.uniform(jax.random.fold_in(key, 1), (2,), maxval=maps.GOAL_NOISE)
+
+
+def make_maze_evaluator(maze: str, controller: Controller, num_episodes: int, horizon: int):
+    """-> pure `run(params, key) -> eval.make_evaluator output` with planner + controller."""
+    from opal_jax.envs import eval as eval_lib
+    from opal_jax.envs.controllers import planner_policy
+    from opal_jax.envs.planner import get_planner
+
+    env = RandomGoalAntMaze(maze, start="random", terminate_on_success=True)
+    policy = planner_policy(get_planner(maze), controller)
+    return eval_lib.make_evaluator(env, policy, num_episodes, horizon=horizon,
+                                   init_carry=lambda s: s.info["goal"], num_trajectories=16)
+
+
+# ----------------------------------------------------------------------------------- main
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    num_envs: int = 2048
+    unroll_length: int = 32
+    num_minibatches: int = 16
+    update_epochs: int = 4
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    episode_length: int = 500
+    learning_rate: float = 3e-4
+    entropy_coef: float = 1e-3
+    gamma: float = 0.99
+    train_seconds: float = 300.0
+    max_updates: int = 100000
+    chunk: int = 10
+    eval_maze: str = "medium"
+    eval_episodes: int = 256
+    eval_horizon: int = 1000
+    seed: int = 0
+    out: str = "runs/expert"
+    weights: str = WEIGHTS
+    results: str = RESULTS
+    resume: str = ""
+
+
+def _parse(argv) -> ExpertConfig:
+    p = argparse.ArgumentParser(prog="python -m opal_jax expert", description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(ExpertConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.name == "hidden_sizes":
+            p.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=f.default)
+        else:
+            p.add_argument(flag, type=type(f.default), default=f.default)
+    return ExpertConfig(**vars(p.parse_args(argv)))
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = _parse(list(sys.argv[1:] if argv is None else argv))
+    t_start = time.time()
+    os.makedirs(cfg.out, exist_ok=True)
+    pcfg = ppo.PPOConfig(num_envs=cfg.num_envs, unroll_length=cfg.unroll_length, num_minibatches=cfg.num_minibatches,
+                         update_epochs=cfg.update_epochs, hidden_sizes=tuple(cfg.hidden_sizes))
+    hp = ppo.PPOHParams(learning_rate=cfg.learning_rate, entropy_coef=cfg.entropy_coef, gamma=cfg.gamma)
+    arena = AntGoalArena()
+    env = wrap_for_training(arena, cfg.episode_length, batch_size=cfg.num_envs)
+    state = jax.jit(lambda k: ppo.init(k, env, pcfg, hp))(jax.random.PRNGKey(cfg.seed))
+    if cfg.resume:
+        with open(cfg.resume, "rb") as f:
+            saved = serialization.from_bytes(
+                {"policy": state.policy_params, "value": state.value_params, "opt": state.opt_state,
+                 "obs_stats": state.obs_stats, "step": state.step}, f.read())
+        state = state.replace(policy_params=saved["policy"], value_params=saved["value"], opt_state=saved["opt"],
+                              obs_stats=saved["obs_stats"], step=saved["step"])
+        print(f"resumed from {cfg.resume} at update {int(state.step)}", flush=True)
+    train_step = ppo.make_train_step(env, pcfg, cfg.chunk)
+    steps_per_update = cfg.num_envs * cfg.unroll_length
+    log = open(os.path.join(cfg.out, "train_log.csv"), "a")
+    t_train = time.time()
+    t_compile = None
+    history = []
+    while True:
+        t0 = time.time()
+        state, m = train_step(state)
+        m = jax.device_get(m)
+        dt = time.time() - t0
+        if t_compile is None:
+            t_compile = dt
+        upd = int(state.step)
+        row = {k: float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else float("nan")
+               for k, v in ((k, np.asarray(v, np.float64)) for k, v in m.items())}
+        row.update(update=upd, env_steps=upd * steps_per_update, seconds=time.time() - t_train,
+                   steps_per_s=cfg.chunk * steps_per_update / dt)
+        history.append(row)
+        print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+        log.write(json.dumps(row) + "\n")
+        log.flush()
+        ckpt = {"policy": state.policy_params, "value": state.value_params, "opt": state.opt_state,
+                "obs_stats": state.obs_stats, "step": state.step}
+        with open(os.path.join(cfg.out, "ckpt.msgpack"), "wb") as f:
+            f.write(serialization.to_bytes(jax.device_get(ckpt)))
+        save_controller(os.path.join(cfg.out, "ant_controller.msgpack"), state.policy_params, state.obs_stats,
+                        cfg.hidden_sizes)
+        if time.time() - t_train >= cfg.train_seconds or upd >= cfg.max_updates:
+            break
+    train_seconds = time.time() - t_train
+    save_controller(cfg.weights, state.policy_params, state.obs_stats, cfg.hidden_sizes)
+
+    controller = Controller(tuple(cfg.hidden_sizes))
+    params = (state.policy_params, state.obs_stats)
+    t_eval = time.time()
+    run = jax.jit(make_maze_evaluator(cfg.eval_maze, controller, cfg.eval_episodes, cfg.eval_horizon))
+    out = jax.device_get(run(params, jax.random.PRNGKey(cfg.seed + 1)))
+    eval_seconds = time.time() - t_eval
+    success = np.asarray(out["success"]) > 0
+    steps = np.asarray(out["steps"])
+    tail = history[-min(5, len(history)):]
+    result = {
+        "command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
+        "device": _device(),
+        "host": platform.node(),
+        "config": dataclasses.asdict(cfg),
+        "updates": int(state.step),
+        "env_steps": int(state.step) * steps_per_update,
+        "train_seconds": round(train_seconds, 1),
+        "first_chunk_seconds_incl_compile": round(t_compile, 1),
+        "train_env_steps_per_s": round(float(np.mean([r["steps_per_s"] for r in tail])), 0),
+        "final_train_metrics": {k: tail[-1][k] for k in ("reward", "episode_return", "progress", "reached")
+                                if k in tail[-1]},
+        "eval": {"maze": cfg.eval_maze, "task": "random start cell, random goal cell + U[0,1)^2, planner waypoints",
+                 "episodes": int(success.size), "horizon": cfg.eval_horizon,
+                 "success_rate": float(success.mean()),
+                 "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
+                 "final_distance_mean": float(np.mean(out["final_distance"])),
+                 "seconds_incl_compile": round(eval_seconds, 1)},
+        "wall_clock_seconds": round(time.time() - t_start, 1),
+    }
+    for path in {cfg.results, os.path.join(cfg.out, "ant_controller.json")}:
+        with open(path, "w") as f:
+            json.dump(result, f, indent=1)
+    np.savez(os.path.join(cfg.out, "eval_trajectories.npz"), xy=np.asarray(out["xy"]), goal=np.asarray(out["goal"]),
+             success=success)
+    print(json.dumps({k: result[k] for k in ("updates", "env_steps", "train_seconds", "train_env_steps_per_s",
+                                             "eval")}, indent=1), flush=True)
+    return 0

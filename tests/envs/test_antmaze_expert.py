@@ -1,0 +1,79 @@
+"""The ant controller's input features and weight files (no MJX compile: fast)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from opal_jax.agents import ppo
+from opal_jax.envs import expert
+from opal_jax.errors import ConfigError
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _random_obs(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    qpos = np.r_[rng.uniform(-5, 5, 2), 0.6, q, rng.uniform(-1, 1, 8)]
+    return np.r_[qpos, rng.normal(size=14)].astype(np.float64)
+
+
+def test_features_are_invariant_to_rotating_and_shifting_the_world():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        obs, wp = _random_obs(rng), rng.uniform(-5, 5, 2)
+        phi, shift = rng.uniform(0, 2 * np.pi), rng.uniform(-3, 3, 2)
+        c, s = np.cos(phi), np.sin(phi)
+        rot = np.array([[c, -s], [s, c]])
+        obs2 = obs.copy()
+        obs2[:2] = rot @ obs[:2] + shift
+        obs2[3:7] = _quat_mul(np.array([np.cos(phi / 2), 0, 0, np.sin(phi / 2)]), obs[3:7])
+        obs2[15:17] = rot @ obs[15:17]  # world-frame linear velocity turns; body-frame angular does not
+        wp2 = rot @ wp + shift
+        f1 = np.asarray(expert.controller_features(jnp.asarray(obs), jnp.asarray(wp)))
+        f2 = np.asarray(expert.controller_features(jnp.asarray(obs2), jnp.asarray(wp2)))
+        assert f1.shape == (expert.FEATURE_SIZE,)
+        np.testing.assert_allclose(f1, f2, atol=1e-4)
+
+
+def test_target_vector_in_heading_frame_and_clipped():
+    obs = np.zeros(29, np.float32)
+    obs[3] = 1.0  # identity orientation: heading +x
+    f = np.asarray(expert.controller_features(jnp.asarray(obs), jnp.array([0.0, 2.0])))
+    np.testing.assert_allclose(f[-2:], [0.0, 2.0], atol=1e-6)
+    f = np.asarray(expert.controller_features(jnp.asarray(obs), jnp.array([30.0, 0.0])))
+    np.testing.assert_allclose(f[-2:], [expert.MAX_TARGET, 0.0], atol=1e-5)
+    # yawed by +90 degrees: a waypoint straight ahead (+y in the world) is +x in the heading frame
+    obs[3:7] = [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]
+    f = np.asarray(expert.controller_features(jnp.asarray(obs), jnp.array([0.0, 2.0])))
+    np.testing.assert_allclose(f[-2:], [2.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(f[1:5], [1, 0, 0, 0], atol=1e-6)  # the yaw is taken out
+
+
+def test_controller_save_load_round_trip(tmp_path):
+    hidden = (16, 8)
+    net = ppo.GaussianPolicy(8, hidden, 0.0)
+    params = net.init(jax.random.PRNGKey(3), jnp.zeros((1, expert.FEATURE_SIZE)))
+    stats = ppo.RunningStats(jnp.arange(29.0), jnp.full(29, 2.0), jnp.asarray(7.0))
+    path = str(tmp_path / "c.msgpack")
+    expert.save_controller(path, params, stats, hidden)
+    ctrl, loaded = expert.load_controller("medium", path=path)
+    assert ctrl.hidden_sizes == hidden
+    obs = jnp.asarray(_random_obs(np.random.default_rng(1)), jnp.float32)
+    a1 = ctrl(loaded, obs, jnp.array([1.0, 2.0]), jax.random.PRNGKey(0))
+    a2 = expert.Controller(hidden)((params, stats), obs, jnp.array([1.0, 2.0]), jax.random.PRNGKey(0))
+    assert a1.shape == (8,) and np.all(np.abs(np.asarray(a1)) <= 1.0)
+    np.testing.assert_allclose(np.asarray(a1), np.asarray(a2), rtol=1e-6)
+
+
+def test_missing_weights_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="make expert"):
+        expert.load_controller(path=str(tmp_path / "none.msgpack"))
