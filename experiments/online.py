@@ -163,7 +163,8 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
                                 actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
                                 batch_size=cfg.batch_size)
         steps_per_transition = 1
-        fns = sac.make_online_fns(episodic, sac_cfg, _online_cfg(cfg), hparams=hp)
+        fns = sac.make_online_fns(episodic, sac_cfg, _online_cfg(cfg), hparams=hp,
+                                  warmup_with_actor=(method == "sac_bc"))
         data = None
     iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
     return (*fns, data, sac_cfg, iterations)

@@ -336,7 +336,8 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
                     explore_fn: Callable[[Any, jax.Array, jax.Array], jax.Array] | None = None,
                     env_step_fn: Callable[[Any, Any, jax.Array], Any] | None = None,
                     prior_fn_of: Callable[[Any], PriorFn] | None = None,
-                    init_actor_params: Any = None) -> tuple[Callable, Callable]:
+                    init_actor_params: Any = None,
+                    warmup_with_actor: bool = False) -> tuple[Callable, Callable]:
     """(init_fn(key), step_fn(state, data, key)) for `train/loop.py`.
 
     env: an unbatched env (EpisodeWrapper'd; `LatentActionWrapper` outside it for latents).
@@ -346,6 +347,8 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
       (default env.step); the latent env gets the frozen primitive parameters through it.
     prior_fn_of(data) -> prior_fn for the KL penalty (None: no penalty).
     init_actor_params: start the actor from these (SAC+BC), else random.
+    warmup_with_actor: the first transitions also come from the actor (an actor initialised by
+      BC explores better than uniform noise), `learning_starts` then only delays the updates.
     `data` is the pytree `train` shares across seeds (frozen primitives, or None).
     """
     if sac_cfg.batch_size > cfg.buffer_size:
@@ -381,7 +384,10 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
         es = state.env_state
         policy_a = policy_dist(sac_cfg, state.sac.actor_params, es.obs).sample(k_act)
         warmup = state.transitions < cfg.learning_starts
-        action = jnp.where(warmup, explore(data, es.obs, k_explore), policy_a)
+        if warmup_with_actor:
+            action = policy_a
+        else:
+            action = jnp.where(warmup, explore(data, es.obs, k_explore), policy_a)
 
         nxt = jax.vmap(lambda s, a: step_one(data, s, a))(es, action)
         done = nxt.done > 0
