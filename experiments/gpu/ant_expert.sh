@@ -13,7 +13,7 @@ python3 -m opal_jax expert --train-seconds "$TRAIN_SECONDS" --out "$OUT/expert" 
   --weights "$OUT/ant_controller.msgpack" --results "$OUT/ant_controller.json" "$@" 2>&1 | tee "$OUT/expert.log"
 # env steps/s of the medium AntMaze (zero actions, no policy), while the call has time left
 BENCH_SECONDS=${BENCH_SECONDS:-90}
-timeout "$BENCH_SECONDS" python3 - "$OUT/bench.json" <<'PY' 2>&1 | tee "$OUT/bench.log"
+[ "$BENCH_SECONDS" -gt 0 ] && timeout "$BENCH_SECONDS" python3 - "$OUT/bench.json" <<'PY' 2>&1 | tee "$OUT/bench.log"
 import json, sys, time
 import jax, jax.numpy as jnp
 from opal_jax.envs.antmaze import AntMaze
