@@ -229,9 +229,11 @@ class BCOpalState:
 
 
 def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, batch_size: int,
-                 finetune: bool = True):
-    """Task-policy BC on (s_k, z_k) and latent-conditioned BC of the decoder on the same windows,
-    one update of each per step. data = {'x', 'y' (z labels), 'win_obs', 'win_act'}."""
+                 finetune_steps: int = 0):
+    """Task-policy BC on (s_k, z_k) every step and latent-conditioned BC of the decoder on the
+    same windows during the first `finetune_steps` steps (0: never). A few hundred windows of
+    10 demos are quickly over-fit by the decoder, hence the separate, short budget.
+    data = {'x', 'y' (z labels), 'win_obs', 'win_act'}."""
     from opal_jax import primitives as P
 
     net, task_init, task_step = make_bc(prim.config.obs_dim, prim.latent_dim, hidden, lr, batch_size)
@@ -243,7 +245,7 @@ def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, ba
     def step_fn(state, data, key):
         k_task, k_dec = jax.random.split(key)
         task, m = task_step(state.task, data, k_task)
-        if not finetune:
+        if finetune_steps <= 0:
             return state.replace(task=task), m
         idx = jax.random.randint(k_dec, (batch_size,), 0, data["win_obs"].shape[0])
         obs, act, z = data["win_obs"][idx], data["win_act"][idx], data["y"][idx]
@@ -255,8 +257,10 @@ def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, ba
 
         nll, g = jax.value_and_grad(loss)(state.decoder)
         upd, opt = _adam(decoder_lr).update(g, state.decoder_opt, state.decoder)
-        return (BCOpalState(task, optax.apply_updates(state.decoder, upd), opt),
-                {**m, "decoder_nll": nll})
+        on = state.task.steps < finetune_steps
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(on, a, b), new, old)
+        return (BCOpalState(task, keep(optax.apply_updates(state.decoder, upd), state.decoder),
+                            keep(opt, state.decoder_opt)), {**m, "decoder_nll": nll})
 
     return net, init_fn, step_fn
 
@@ -376,8 +380,10 @@ class ImitationConfig:
     """Task policy / BC learning rate."""
     decoder_lr: float = 3e-4
     """Primitive fine-tuning learning rate (paper: 3e-4)."""
-    finetune_decoder: bool = True
-    """Fine-tune the primitive policy on the demo windows (paper: yes)."""
+    finetune_steps: int = 0
+    """Decoder fine-tuning updates on the demo windows (0 = frozen primitives). The paper
+    fine-tunes (budget not given); on pointmaze umaze every budget tried (200, 500, 2000 at lr
+    3e-4; 2000 at 1e-5) scored below frozen primitives (docs/notes/online.md), hence 0."""
     label: str = "mean"
     """Latent labels: 'mean' of q(z|tau) or a 'sample'."""
     demo_noise: float = 0.1
@@ -467,7 +473,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         data = {"x": jnp.asarray(win.observations[:, 0]), "y": z, "win_obs": jnp.asarray(win.observations),
                 "win_act": jnp.asarray(win.actions)}
         net, init_fn, step_fn = make_bc_opal(prim, cfg.policy_hidden, cfg.lr, cfg.decoder_lr, cfg.batch_size,
-                                             cfg.finetune_decoder)
+                                             cfg.finetune_steps)
         res = train(init_fn, step_fn, data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                           progress=cfg.progress, desc="bc_opal"), seeds)
         task_fn = lambda p, obs, k: net.apply(p, obs).mode()

@@ -87,7 +87,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
     argv = ["--env", "pointmaze-umaze", "--num-demos", "2", "--seeds", "0,1", "--methods", "bc_opal,bc_pretrained",
             "--dataset", path,
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
-            "--gru-layers", "1", "--opal-steps", "20", "--policy-hidden", "16", "16", "--bc-steps", "20",
+            "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--no-progress"]
     assert imitation.main(argv) == 0
