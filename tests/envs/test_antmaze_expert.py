@@ -77,3 +77,13 @@ def test_controller_save_load_round_trip(tmp_path):
 def test_missing_weights_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="make expert"):
         expert.load_controller(path=str(tmp_path / "none.msgpack"))
+
+
+def test_committed_weights_load_through_the_registry():
+    from opal_jax.envs.registry import make_controller
+
+    ctrl, params = make_controller("antmaze-medium-diverse")
+    assert isinstance(ctrl, expert.Controller)
+    obs = jnp.asarray(_random_obs(np.random.default_rng(2)), jnp.float32)
+    a = np.asarray(ctrl(params, obs, obs[:2] + jnp.array([3.0, 0.0]), jax.random.PRNGKey(0)))
+    assert a.shape == (8,) and np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1.0)
