@@ -42,6 +42,7 @@ from flax import struct
 
 from experiments.configs.offline import METHODS, preset
 from opal_jax.errors import ConfigError
+from opal_jax.train.sharding import shard_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,8 +113,8 @@ class OfflineConfig:
     results_dir: str = "results"
     tag: str | None = None
     """results file name; default: the method (+ _z<dim> when dim z != 8)."""
-    devices: int = 1
-    """accepted for `make offline`; this command runs on one device."""
+    devices: str = "1"
+    """accelerators to spread the runs over: N or 'all' (seeds first, then each batch; 1 = no mesh)."""
     progress: bool = True
 
 
@@ -246,7 +247,7 @@ def get_primitives(cfg: OfflineConfig, ds, run_dir: str) -> list:
                         hidden=int(cfg.pretrain_hidden), gru_layers=int(cfg.pretrain_gru_layers),
                         c=int(cfg.c), latent_dim=int(cfg.latent_dim), log_every=min(cfg.log_every, cfg.pretrain_updates),
                         eval_every=0, checkpoint_every=max(cfg.pretrain_updates // 2, 1), plots=False,
-                        progress=cfg.progress)
+                        progress=cfg.progress, devices=str(cfg.devices))
     out = pretrain(ds, pc, seeds=list(cfg.seeds), run_dir=os.path.join(run_dir, "pretrain"))
     return out if isinstance(out, list) else [out]
 
@@ -324,7 +325,8 @@ def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_
     def step_fn(state: RunState, data: StackedLowLevel, key):
         pick = jax.random.randint(key, (B,), 0, data.index.shape[0])
         idx = data.index[pick]
-        batch = (data.observations[idx], data.actions[idx], data.mask[pick], data.z[state.data_index, pick])
+        batch = shard_batch((data.observations[idx], data.actions[idx], data.mask[pick],
+                             data.z[state.data_index, pick]))
         learner, metrics = bc.latent_update(state.learner, batch, log_prob)
         return state.replace(learner=learner), metrics
 
@@ -332,7 +334,8 @@ def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_
     state = RunState(data_index=jnp.arange(n, dtype=jnp.int32) % S, learner=learners)
     tc = TrainConfig(num_steps=int(cfg.finetune_updates), log_every=min(cfg.log_every, cfg.finetune_updates),
                      checkpoint_every=0, progress=cfg.progress, desc="finetune primitives")
-    res = train(None, step_fn, lo, tc, seeds, state=state, run_dir=os.path.join(run_dir, "finetune"))
+    res = train(None, step_fn, lo, tc, seeds, state=state, run_dir=os.path.join(run_dir, "finetune"),
+                mesh=_mesh(cfg, n))
     return res.state.learner.params
 
 
@@ -376,6 +379,13 @@ def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: 
     raise ConfigError(f"unknown method {cfg.method!r}")
 
 
+def _mesh(cfg: OfflineConfig, runs: int):
+    """The device mesh for --devices (None: one device, the default path)."""
+    from opal_jax.train.sharding import mesh_from_flags, parse_devices
+
+    return mesh_from_flags(parse_devices(cfg.devices), runs=runs)
+
+
 def stacked_step_fn(update_fn, batch_size: int):
     """step_fn over per-seed stacked D_hi: sample rows, take this run's z, update."""
     from opal_jax.data.relabel import Transitions
@@ -386,7 +396,7 @@ def stacked_step_fn(update_fn, batch_size: int):
         batch = Transitions(observations=data.observations[idx], actions=data.z[state.data_index, idx],
                             rewards=data.rewards[idx], next_observations=data.next_observations[idx],
                             dones=data.dones[idx], discount_sum=data.discount_sum[idx])
-        learner, metrics = update_fn(state.learner, batch, k_update)
+        learner, metrics = update_fn(state.learner, shard_batch(batch), k_update)
         return state.replace(learner=learner), metrics
 
     return step_fn
@@ -397,7 +407,8 @@ def flat_step_fn(update_fn, batch_size: int):
 
     def step_fn(state: RunState, data, key):
         k_batch, k_update = jax.random.split(key)
-        learner, metrics = update_fn(state.learner, sample_transitions(data, k_batch, batch_size), k_update)
+        learner, metrics = update_fn(state.learner, shard_batch(sample_transitions(data, k_batch, batch_size)),
+                                     k_update)
         return state.replace(learner=learner), metrics
 
     return step_fn
@@ -495,8 +506,6 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     tag = result_tag(cfg)
     run_dir = os.path.join(cfg.run_dir or os.path.join("runs", "offline", spec.dataset_name), tag)
     os.makedirs(run_dir, exist_ok=True)
-    if cfg.devices != 1:
-        print(f"[offline] --devices {cfg.devices}: this command runs on one device", file=sys.stderr)
     seeds = list(cfg.seeds)
     n = len(seeds)
     t_start = time.time()
@@ -565,7 +574,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      progress=cfg.progress, desc=f"{cfg.method}")
     t0 = time.time()
     res = train(init_fn, step_fn, data, tc, seeds, hparams=jnp.arange(n, dtype=jnp.int32) % S,
-                run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn)
+                run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn, mesh=_mesh(cfg, n))
     timings["offline_rl_s"] = time.time() - t0
     timings["eval_s_each"] = eval_seconds
     timings["updates_per_s_per_seed"] = res.steps_per_second

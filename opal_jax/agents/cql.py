@@ -297,9 +297,12 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
 def make_step_fn(cfg: CQLConfig) -> Callable:
     """`step_fn(state, data: Transitions, key)` for `train/loop.py`: sample a batch, update."""
 
+    from opal_jax.train.sharding import shard_batch
+
     def step_fn(state: CQLState, data: Transitions, key: jax.Array):
         k_batch, k_update = jax.random.split(key)
-        return update(state, sample_transitions(data, k_batch, cfg.batch_size), k_update, cfg)
+        # shard_batch: split the batch over a 'data' mesh axis when the trainer runs on one
+        return update(state, shard_batch(sample_transitions(data, k_batch, cfg.batch_size)), k_update, cfg)
 
     return step_fn
 
