@@ -63,10 +63,10 @@ table: $(STAMP)
 	$(RUN) table $(ARGS)
 
 imitation: $(STAMP)
-	$(RUN) imitation --env $(ENV) --num-demos $(N_DEMOS) --seeds $(SEEDS) $(ARGS)
+	$(RUN) imitation --env $(ENV) --num-demos $(N_DEMOS) --seeds $(SEEDS) $(if $(N),--num-transitions $(N)) $(ARGS)
 
 online: $(STAMP)
-	$(RUN) online --env $(ENV) --reward $(REWARD) --seeds $(SEEDS) $(ARGS)
+	$(RUN) online --env $(ENV) --reward $(REWARD) --seeds $(SEEDS) $(if $(N),--num-transitions $(N)) $(ARGS)
 
 bench: $(STAMP)
 	$(RUN) bench $(ARGS)

@@ -190,7 +190,9 @@ class AutoResetWrapper(Wrapper):
     Works on single or vmapped envs (wrap outside VmapWrapper).
     """
 
-    _KEEP = ("truncation", "steps")
+    # Per-step bookkeeping of the finished step, never the new episode's: the latent wrapper's
+    # 'discount' / 'low_level_steps' describe the c-step window that just ended.
+    _KEEP = ("truncation", "steps", "discount", "low_level_steps")
 
     def reset(self, key: jax.Array) -> EnvState:
         key, sub = _split_batched(key)
