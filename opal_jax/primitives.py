@@ -52,7 +52,7 @@ class Primitives:
         return path
 
     @classmethod
-    def load(cls, path: str) -> "Primitives":
+    def load(cls, path: str) -> Primitives:
         cfg_path, params_path = os.path.join(path, "config.json"), os.path.join(path, "params.msgpack")
         for p in (cfg_path, params_path):
             if not os.path.exists(p):
@@ -76,7 +76,7 @@ class Primitives:
         return cls(params=jax.tree.map(jnp.asarray, params), config=config)
 
     @classmethod
-    def from_state(cls, state: _opal.OPALState, config: OPALConfig) -> "Primitives":
+    def from_state(cls, state: _opal.OPALState, config: OPALConfig) -> Primitives:
         return cls(params=state.params, config=config)
 
     # Methods return distribution parameters, like `opal_jax.agents.opal.encode/prior` (what

@@ -68,7 +68,7 @@ class OPALConfig:
             if isinstance(v, tuple) and len(v) != self.act_dim:
                 raise ConfigError(f"OPALConfig.{name} has {len(v)} entries, act_dim is {self.act_dim}")
         if not all(lo < hi for lo, hi in zip(_per_dim(self.action_low, self.act_dim),
-                                               _per_dim(self.action_high, self.act_dim))):
+                                               _per_dim(self.action_high, self.act_dim), strict=True)):
             raise ConfigError(f"OPALConfig: action_low {self.action_low} must be < action_high "
                               f"{self.action_high} in every dimension")
         if self.grad_clip is not None and not self.grad_clip > 0:

@@ -86,7 +86,7 @@ class DiagGaussian:
     def entropy(self) -> jnp.ndarray:
         return jnp.sum(self.log_std + 0.5 * (1.0 + LOG_2PI), axis=-1)
 
-    def kl(self, other: "DiagGaussian") -> jnp.ndarray:
+    def kl(self, other: DiagGaussian) -> jnp.ndarray:
         """Analytic KL(self || other), summed over the event axis."""
         return gaussian_kl(self.mean, self.log_std, other.mean, other.log_std)
 

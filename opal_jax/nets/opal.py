@@ -34,8 +34,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from opal_jax.nets.distributions import (LOG_STD_MAX, LOG_STD_MIN, ClippedGaussian, DiagGaussian,
-                                         TanhGaussian, bound_log_std)
+from opal_jax.nets.distributions import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    ClippedGaussian,
+    DiagGaussian,
+    TanhGaussian,
+    bound_log_std,
+)
 from opal_jax.nets.gru import BiGRU
 from opal_jax.nets.mlp import MLP
 

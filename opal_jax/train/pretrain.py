@@ -16,7 +16,8 @@ import dataclasses
 import json
 import os
 import sys
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -221,7 +222,7 @@ def _write_outputs(config: PretrainConfig, prims, seeds, result, val_batch) -> N
     for row in result.history:
         if any(k.startswith("eval/") for k in row):
             last_eval[row["run"]] = {k[5:]: v for k, v in row.items() if k.startswith("eval/")}
-    for i, (prim, seed) in enumerate(zip(prims, seeds)):
+    for i, (prim, seed) in enumerate(zip(prims, seeds, strict=True)):
         path = prim.save(os.path.join(config.run_dir, "primitives", f"seed_{seed}"))
         summary["runs"].append({"seed": seed, "path": path, **last_eval.get(i, {})})
     with open(os.path.join(config.run_dir, "summary.json"), "w") as f:
@@ -229,7 +230,7 @@ def _write_outputs(config: PretrainConfig, prims, seeds, result, val_batch) -> N
     if config.plots and val_batch is not None:
         from opal_jax.viz import plot_decoded_rollouts, plot_latents
 
-        for prim, seed in zip(prims, seeds):
+        for prim, seed in zip(prims, seeds, strict=True):
             plot_latents(prim, val_batch, os.path.join(config.run_dir, f"latents_seed_{seed}.png"),
                          xy_dims=config.xy_dims)
             plot_decoded_rollouts(prim, val_batch,

@@ -7,8 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from opal_jax.nets.distributions import (ClippedGaussian, DiagGaussian, TanhGaussian, bound_log_std,
-                                         gaussian_kl)
+from opal_jax.nets.distributions import (
+    ClippedGaussian,
+    DiagGaussian,
+    TanhGaussian,
+    bound_log_std,
+    gaussian_kl,
+)
 
 
 def _np_normal_logpdf(x, m, s):
