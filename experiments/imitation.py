@@ -13,7 +13,7 @@
    demos (the paper's fair BC); `bc`, BC on the demos only.
 
 Each method trains every seed in one vmapped jit (`train/loop.py`), evaluates 100 episodes per
-seed, and writes `results/<env>/<method>.json` (see `write_results`).
+seed, and writes `results/<env>/il_<method>.json` (see `write_results`).
 
 The primitives come from `--primitives DIR` (a saved `Primitives`); when that directory does not
 exist they are pre-trained here on `--dataset` and saved there (helpers shared with
@@ -86,6 +86,12 @@ def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, hor
         return [float(x) for x in success.mean(axis=1)]
 
     return evaluate
+
+
+def result_tag(method: str) -> str:
+    """Results file name of an imitation method: 'il_' keeps them apart from offline RL's
+    files in the same results/<env>/ folder (imitation's `bc` is not offline RL's `bc`)."""
+    return f"il_{method}"
 
 
 def write_results(out_dir: str, env: str, method: str, payload: dict) -> str:
@@ -482,7 +488,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         hp = hierarchical_policy(task_fn, decode_fn, c)
         rates = evaluate_all(hp, HierarchicalParams(res.state.task.params, res.state.decoder),
                              init_carry=hp.init(prim.latent_dim))
-        written["bc_opal"] = write_results(cfg.out, env_id, "bc_opal", {
+        written["bc_opal"] = write_results(cfg.out, env_id, result_tag("bc_opal"), {
             **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
             "wall_clock_s": time.time() - t0})
@@ -504,7 +510,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
         rates = evaluate_all(_bc_policy(net), res.state.params)
-        written[method] = write_results(cfg.out, env_id, method, {
+        written[method] = write_results(cfg.out, env_id, result_tag(method), {
             **common, "method": method, "final_success": rates,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
         print(f"[imitation] {method} success per seed {rates}")

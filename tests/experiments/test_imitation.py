@@ -92,7 +92,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--no-progress"]
     assert imitation.main(argv) == 0
     for method in ("bc_opal", "bc_pretrained"):
-        res = json.loads((out / "pointmaze-umaze-diverse" / f"{method}.json").read_text())
+        res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}.json").read_text())
         assert res["method"] == method and res["seeds"] == [0, 1]
         assert len(res["final_success"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success"])
     assert (tmp_path / "prim" / "config.json").exists()
