@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import os
 import shlex
@@ -329,6 +330,14 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
         written[name] = write_results(cfg.out, env_id, name, r)
         print(f"[online] {name}: final success per seed {r['final_success']} "
               f"after {np.mean([c[-1] for c in r['curves']['env_steps']]):.3g} env steps, {r['wall_clock_s']:.0f}s")
+    # the picture compares every method that has a results file for this reward, including
+    # those of earlier calls (methods are often run one call each)
+    for method in ("sac_opal", "sac", "sac_bc"):
+        path = os.path.join(cfg.out, env_id, f"{method}_{cfg.reward}.json")
+        if method not in results and os.path.exists(path):
+            with open(path) as f:
+                results[method] = json.load(f)
+    results = {m: results[m] for m in ("sac_opal", "sac", "sac_bc") if m in results}
     plot = os.path.join(cfg.out, env_id, f"online_{cfg.reward}.png")
     plot_curves(results, plot, f"{env_id} ({cfg.reward} reward), {len(seeds)} seeds")
     print(f"[online] wrote {sorted(written.values())} and {plot}")
