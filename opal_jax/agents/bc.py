@@ -92,8 +92,11 @@ def update(state: BCState, batch: Transitions, cfg: BCConfig) -> tuple[BCState, 
 
 
 def make_step_fn(cfg: BCConfig) -> Callable:
+    from opal_jax.train.sharding import shard_batch
+
     def step_fn(state, data: Transitions, key):
-        return update(state, sample_transitions(data, key, cfg.batch_size), cfg)
+        # shard_batch: split the batch over a 'data' mesh axis when the trainer runs on one
+        return update(state, shard_batch(sample_transitions(data, key, cfg.batch_size)), cfg)
 
     return step_fn
 

@@ -160,8 +160,11 @@ def update(state: IQLState, batch: Transitions, cfg: IQLConfig) -> tuple[IQLStat
 
 
 def make_step_fn(cfg: IQLConfig) -> Callable:
+    from opal_jax.train.sharding import shard_batch
+
     def step_fn(state, data: Transitions, key):
-        return update(state, sample_transitions(data, key, cfg.batch_size), cfg)
+        # shard_batch: split the batch over a 'data' mesh axis when the trainer runs on one
+        return update(state, shard_batch(sample_transitions(data, key, cfg.batch_size)), cfg)
 
     return step_fn
 
