@@ -113,6 +113,10 @@ class OfflineConfig:
     results_dir: str = "results"
     tag: str | None = None
     """results file name; default: the method (+ _z<dim> when dim z != 8)."""
+    time_limit: float = 0.0
+    """wall-clock budget of each method's run in seconds (0 = none): offline RL stops early
+    (checkpointed and evaluated; `updates_done` in the results) so the run ends within it;
+    the same command again resumes to --num-updates."""
     devices: str = "1"
     """accelerators to spread the runs over: N or 'all' (seeds first, then each batch; 1 = no mesh)."""
     progress: bool = True
@@ -571,7 +575,9 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
 
     tc = TrainConfig(num_steps=int(cfg.num_updates), log_every=min(int(cfg.log_every), int(cfg.num_updates)),
                      checkpoint_every=int(cfg.eval_every), eval_every=int(cfg.eval_every),
-                     progress=cfg.progress, desc=f"{cfg.method}")
+                     progress=cfg.progress, desc=f"{cfg.method}",
+                     time_limit_s=max(cfg.time_limit - (time.time() - t_start), 1.0) if cfg.time_limit else 0.0,
+                     eval_reserve_s=90.0)  # the first evaluation compiles the MJX rollout
     t0 = time.time()
     res = train(init_fn, step_fn, data, tc, seeds, hparams=jnp.arange(n, dtype=jnp.int32) % S,
                 run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn, mesh=_mesh(cfg, n))
@@ -597,6 +603,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     payload = {
         "env": spec.dataset_name, "method": cfg.method, "tag": tag, "seeds": seeds,
         "final_success": final_success,
+        "updates_done": int(res.steps_done), "stopped_by_time_limit": bool(res.steps_done < int(cfg.num_updates)),
         "final_success_mean": float(np.mean(final_success)), "final_success_std": float(np.std(final_success)),
         "mean_steps_to_success": steps_to_success,
         "curves": curves,

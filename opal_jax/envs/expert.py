@@ -228,6 +228,9 @@ class ExpertConfig:
     weights: str = WEIGHTS
     results: str = RESULTS
     resume: str = ""
+    eval_only: bool = False
+    """skip training: evaluate the controller in --weights on --eval-maze (comma-separated
+    mazes allowed) and write <out>/controller_eval_<maze>.json."""
 
 
 def _parse(argv) -> ExpertConfig:
@@ -236,6 +239,8 @@ def _parse(argv) -> ExpertConfig:
         flag = "--" + f.name.replace("_", "-")
         if f.name == "hidden_sizes":
             p.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=f.default)
+        elif isinstance(f.default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
         else:
             p.add_argument(flag, type=type(f.default), default=f.default)
     return ExpertConfig(**vars(p.parse_args(argv)))
@@ -246,10 +251,40 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
+def evaluate_controller(cfg: ExpertConfig, argv: list[str] | None = None) -> list[dict]:
+    """Success of the saved controller + planner on each maze of `cfg.eval_maze` (random start
+    and goal cells, `eval_horizon` steps); one JSON per maze under `cfg.out`."""
+    controller, params = load_controller(path=cfg.weights)
+    rows = []
+    for maze in [m for m in cfg.eval_maze.split(",") if m]:
+        t0 = time.time()
+        run = jax.jit(make_maze_evaluator(maze, controller, cfg.eval_episodes, cfg.eval_horizon))
+        out = jax.device_get(run(params, jax.random.PRNGKey(cfg.seed + 1)))
+        success = np.asarray(out["success"]) > 0
+        steps = np.asarray(out["steps"])
+        row = {"command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
+               "device": _device(), "weights": cfg.weights, "maze": maze,
+               "task": "random start cell, random goal cell + U[0,1)^2, planner waypoints",
+               "episodes": int(success.size), "horizon": cfg.eval_horizon, "seed": cfg.seed,
+               "success_rate": float(success.mean()),
+               "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
+               "final_distance_mean": float(np.mean(out["final_distance"])),
+               "seconds_incl_compile": round(time.time() - t0, 1),
+               "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+        with open(os.path.join(cfg.out, f"controller_eval_{maze}.json"), "w") as f:
+            json.dump(row, f, indent=1)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     cfg = _parse(list(sys.argv[1:] if argv is None else argv))
     t_start = time.time()
     os.makedirs(cfg.out, exist_ok=True)
+    if cfg.eval_only:
+        evaluate_controller(cfg, argv)
+        return 0
     pcfg = ppo.PPOConfig(num_envs=cfg.num_envs, unroll_length=cfg.unroll_length, num_minibatches=cfg.num_minibatches,
                          update_epochs=cfg.update_epochs, hidden_sizes=tuple(cfg.hidden_sizes))
     hp = ppo.PPOHParams(learning_rate=cfg.learning_rate, entropy_coef=cfg.entropy_coef, gamma=cfg.gamma)

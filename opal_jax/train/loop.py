@@ -57,12 +57,21 @@ class TrainConfig:
     """Also write TensorBoard event files (tensorboardX) next to the CSV log."""
     desc: str = "train"
     """Label of the progress bar and the log files."""
+    time_limit_s: float = 0.0
+    """Wall-clock budget of this call in seconds (0 = none). Training stops at the first chunk
+    boundary after which the next chunk plus the final evaluation would not fit, checkpoints,
+    evaluates and returns with `TrainResult.steps_done < num_steps`; calling again resumes."""
+    eval_reserve_s: float = 60.0
+    """Seconds kept for the final evaluation under `time_limit_s` until an evaluation has been
+    timed (afterwards: the longest evaluation so far)."""
 
     def __post_init__(self):
         if self.num_steps < 0:
             raise ConfigError(f"num_steps must be >= 0, got {self.num_steps}")
         if self.log_every < 1:
             raise ConfigError(f"log_every must be >= 1, got {self.log_every}")
+        if self.time_limit_s < 0:
+            raise ConfigError(f"time_limit_s must be >= 0, got {self.time_limit_s}")
 
 
 @dataclasses.dataclass
@@ -75,6 +84,8 @@ class TrainResult:
     """Updates per second per run, over the chunks this call ran (compile time excluded)."""
     resumed_from: int
     """Step the run resumed from (0 for a fresh run)."""
+    steps_done: int = 0
+    """Updates per run done so far (== the rounded-up num_steps unless time_limit_s stopped it)."""
 
 
 def run_keys(seeds: Sequence[int]) -> jax.Array:
@@ -264,6 +275,17 @@ def train(
     history: list[dict] = []
     run_time, run_steps = 0.0, 0
     step = start
+    t_begin = time.perf_counter()
+    eval_times: list[float] = []
+    evaluated_at: list[int] = []
+    chunk_times: list[float] = []
+
+    def out_of_time() -> bool:
+        if not cfg.time_limit_s:
+            return False
+        reserve = max(eval_times) if eval_times else (cfg.eval_reserve_s if eval_fn is not None else 0.0)
+        next_chunk = max(chunk_times[-3:]) if chunk_times else 0.0
+        return time.perf_counter() - t_begin + next_chunk + reserve > cfg.time_limit_s
 
     def record(rows: list[dict]) -> None:
         history.extend(rows)
@@ -273,7 +295,10 @@ def train(
     def do_eval(at: int) -> None:
         if eval_fn is None:
             return
+        t_eval = time.perf_counter()
         out = {k: np.asarray(v) for k, v in eval_fn(state, at).items()}
+        eval_times.append(time.perf_counter() - t_eval)
+        evaluated_at.append(at)
         record([{"step": at, "run": r, **{f"eval/{k}": float(v[r]) for k, v in out.items()}}
                 for r in range(n_runs)])
         if bar is not None:
@@ -288,6 +313,7 @@ def train(
             dt = time.perf_counter() - t0
             if step > start:  # the first chunk of a call includes compilation
                 run_time, run_steps = run_time + dt, run_steps + cfg.log_every
+                chunk_times.append(dt)
             step += cfg.log_every
             record([{"step": step, "run": r, **{k: float(np.asarray(v)[r]) for k, v in metrics.items()}}
                     for r in range(n_runs)])
@@ -307,7 +333,12 @@ def train(
                 do_eval(step)
             if ckpt is not None and ckpt_every and step % ckpt_every == 0 and step < total:
                 ckpt.save(step, state)
-        if start < total or eval_fn is not None:
+            if step < total and out_of_time():
+                msg = (f"[{cfg.desc}] time limit {cfg.time_limit_s:.0f} s: stopping at step {step} of {total}"
+                       + ("; the same call resumes from here" if ckpt is not None else ""))
+                bar.write(msg) if bar is not None else print(msg, flush=True)
+                break
+        if (start < total or eval_fn is not None) and step not in evaluated_at:
             do_eval(step)
         if ckpt is not None and (ckpt.latest_step() or 0) < step:
             ckpt.save(step, state)
@@ -321,7 +352,7 @@ def train(
 
     return TrainResult(state=state, history=history,
                        steps_per_second=(run_steps / run_time) if run_time else float("nan"),
-                       resumed_from=start)
+                       resumed_from=start, steps_done=step)
 
 
 def unstack(state: Any, i: int) -> Any:

@@ -79,6 +79,14 @@ def test_missing_weights_is_a_clear_error(tmp_path):
         expert.load_controller(path=str(tmp_path / "none.msgpack"))
 
 
+def test_eval_only_flag_parses_and_reads_the_weights(tmp_path):
+    cfg = expert._parse(["--eval-only", "--eval-maze", "umaze,large", "--weights", str(tmp_path / "none.msgpack")])
+    assert cfg.eval_only is True and cfg.eval_maze == "umaze,large"
+    assert expert._parse([]).eval_only is False
+    with pytest.raises(ConfigError, match="make expert"):  # eval-only loads --weights, trains nothing
+        expert.main(["--eval-only", "--weights", str(tmp_path / "none.msgpack"), "--out", str(tmp_path / "o")])
+
+
 def test_committed_weights_load_through_the_registry():
     from opal_jax.envs.registry import make_controller
 

@@ -1,3 +1,4 @@
+import dataclasses
 import os
 import signal
 import subprocess
@@ -84,6 +85,30 @@ def test_eval_fn_and_nan_detection():
     bad = {"x": data["x"], "y": data["y"].at[0].set(jnp.nan)}
     with pytest.raises(FloatingPointError, match="loss"):
         train(toy.init_fn, toy.step_fn, bad, TrainConfig(num_steps=10_000, log_every=500, progress=False))
+
+
+def test_time_limit_stops_checkpoints_evaluates_and_resumes(tmp_path):
+    data, _ = toy.make_data()
+    full = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1])
+    calls = []
+
+    def eval_fn(state, step):
+        calls.append(step)
+        return {"w0": state.w[:, 0]}
+
+    run_dir = str(tmp_path / "run")
+    # a budget already spent after the first chunk: stop at step 50, evaluate once there, checkpoint
+    cut = train(toy.init_fn, toy.step_fn, data, dataclasses.replace(CFG, time_limit_s=1e-9, eval_every=100),
+                seeds=[0, 1], run_dir=run_dir, eval_fn=eval_fn)
+    assert cut.steps_done == 50 and calls == [50]
+    rest = train(toy.init_fn, toy.step_fn, data, dataclasses.replace(CFG, eval_every=100),
+                 seeds=[0, 1], run_dir=run_dir, eval_fn=eval_fn)
+    assert rest.resumed_from == 50 and rest.steps_done == 200 and calls == [50, 100, 200]
+    np.testing.assert_array_equal(np.asarray(rest.state.w), np.asarray(full.state.w))
+    roomy = train(toy.init_fn, toy.step_fn, data, dataclasses.replace(CFG, time_limit_s=1e6), seeds=[0, 1])
+    assert roomy.steps_done == 200
+    with pytest.raises(ConfigError):
+        TrainConfig(num_steps=10, time_limit_s=-1)
 
 
 def test_unstack():
