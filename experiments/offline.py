@@ -117,6 +117,9 @@ class OfflineConfig:
     """wall-clock budget of each method's run in seconds (0 = none): offline RL stops early
     (checkpointed and evaluated; `updates_done` in the results) so the run ends within it;
     the same command again resumes to --num-updates."""
+    eval_reserve: float = 45.0
+    """with --time-limit: seconds kept for the final evaluation until one has been timed in this
+    call (the first one compiles the MJX rollout: ~35 s on an H100 for antmaze)."""
     devices: str = "1"
     """accelerators to spread the runs over: N or 'all' (seeds first, then each batch; 1 = no mesh)."""
     progress: bool = True
@@ -443,6 +446,23 @@ def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
 
 # --------------------------------------------------------------------------- plots
 
+def success_curves(eval_csv: str, eval_log: dict, n: int) -> dict:
+    """{step: [...], success: [[run 0 over steps], ...]} from every evaluation of the run: the
+    trainer's eval CSV (all calls, also those a time limit cut short) and this call's `eval_log`
+    ({step: evaluator output}), which wins where both have a step."""
+    from opal_jax.train.logging import read_csv
+
+    by_step: dict[int, list[float]] = {}
+    if os.path.exists(eval_csv):
+        for r in read_csv(eval_csv):
+            if "eval/success" in r and 0 <= int(r["run"]) < n:
+                by_step.setdefault(int(r["step"]), [float("nan")] * n)[int(r["run"])] = float(r["eval/success"])
+    for step, out in eval_log.items():
+        by_step[int(step)] = [float(np.mean(out["success"][i])) for i in range(n)]
+    steps = sorted(by_step)
+    return {"step": steps, "success": [[by_step[s][i] for s in steps] for i in range(n)]}
+
+
 def plot_curves(path: str, steps, success, title: str) -> str:
     import matplotlib
 
@@ -577,7 +597,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      checkpoint_every=int(cfg.eval_every), eval_every=int(cfg.eval_every),
                      progress=cfg.progress, desc=f"{cfg.method}",
                      time_limit_s=max(cfg.time_limit - (time.time() - t_start), 1.0) if cfg.time_limit else 0.0,
-                     eval_reserve_s=90.0)  # the first evaluation compiles the MJX rollout
+                     eval_reserve_s=float(cfg.eval_reserve))
     t0 = time.time()
     res = train(init_fn, step_fn, data, tc, seeds, hparams=jnp.arange(n, dtype=jnp.int32) % S,
                 run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn, mesh=_mesh(cfg, n))
@@ -585,10 +605,9 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     timings["eval_s_each"] = eval_seconds
     timings["updates_per_s_per_seed"] = res.steps_per_second
 
-    steps_eval = sorted(k for k in eval_log)
-    curves = {"step": steps_eval,
-              "success": [[float(np.mean(eval_log[s]["success"][i])) for s in steps_eval] for i in range(n)]}
-    final = eval_log[steps_eval[-1]]
+    curves = success_curves(os.path.join(run_dir, "offline", f"{cfg.method}_eval.csv"), eval_log, n)
+    steps_eval = curves["step"]
+    final = eval_log[max(eval_log)]
     final_success = [float(np.mean(final["success"][i])) for i in range(n)]
     wall = time.time() - t_start
 

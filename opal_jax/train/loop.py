@@ -287,9 +287,9 @@ def train(
         next_chunk = max(chunk_times[-3:]) if chunk_times else 0.0
         return time.perf_counter() - t_begin + next_chunk + reserve > cfg.time_limit_s
 
-    def record(rows: list[dict]) -> None:
+    def record(rows: list[dict], log: bool = True) -> None:
         history.extend(rows)
-        if logger is not None:
+        if logger is not None and log:
             logger.write(rows)
 
     def do_eval(at: int) -> None:
@@ -299,8 +299,10 @@ def train(
         out = {k: np.asarray(v) for k, v in eval_fn(state, at).items()}
         eval_times.append(time.perf_counter() - t_eval)
         evaluated_at.append(at)
+        # re-evaluating a step an earlier call already logged (a finished run called again) is
+        # returned in `history` but not written to the CSV twice
         record([{"step": at, "run": r, **{f"eval/{k}": float(v[r]) for k, v in out.items()}}
-                for r in range(n_runs)])
+                for r in range(n_runs)], log=at > start or start == 0)
         if bar is not None:
             bar.write(f"[{cfg.desc}] step {at}: " + ", ".join(f"{k}={v.mean():.3f}" for k, v in out.items()))
 

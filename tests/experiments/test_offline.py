@@ -86,3 +86,35 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert bc["method"] == "bc" and len(bc["final_success"]) == 2
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
+
+
+def test_success_curves_merge_earlier_calls_from_the_eval_csv(tmp_path):
+    from experiments.offline import success_curves
+
+    path = tmp_path / "m_eval.csv"
+    path.write_text("step,run,eval/success,eval/final_distance\n10,0,0.0,5\n10,1,0.5,4\n20,0,0.25,3\n20,1,0.75,2\n")
+    this_call = {20: {"success": np.array([[1.0, 0.0], [1.0, 1.0]])}, 30: {"success": np.array([[1.0], [0.0]])}}
+    out = success_curves(str(path), this_call, 2)
+    assert out["step"] == [10, 20, 30]
+    assert out["success"] == [[0.0, 0.5, 1.0], [0.5, 1.0, 0.0]]  # this call's step 20 wins over the CSV's
+    assert success_curves(str(tmp_path / "missing.csv"), this_call, 2)["step"] == [20, 30]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
+    from opal_jax.cli import main as cli
+
+    data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
+    res = str(tmp_path / "results")
+    argv = ["offline", "--env", "pointmaze-umaze-diverse", "--dataset", data, "--results-dir", res,
+            "--method", "bc", "--seeds", "0", "--run-dir", str(tmp_path / "runs"), *TINY, "--num-updates", "40"]
+    # a budget spent before training starts: one chunk (10 updates), evaluated, checkpointed
+    assert cli([*argv, "--time-limit", "0.001", "--eval-reserve", "0"]) == 0
+    cut = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
+    assert cut["updates_done"] == 10 and cut["stopped_by_time_limit"] is True
+    assert cut["curves"]["step"] == [10]
+    assert cli(argv) == 0
+    done = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
+    assert done["updates_done"] == 40 and done["stopped_by_time_limit"] is False
+    assert done["curves"]["step"] == [10, 20, 30, 40]  # the cut call's evaluation is kept

@@ -105,6 +105,11 @@ def test_time_limit_stops_checkpoints_evaluates_and_resumes(tmp_path):
                  seeds=[0, 1], run_dir=run_dir, eval_fn=eval_fn)
     assert rest.resumed_from == 50 and rest.steps_done == 200 and calls == [50, 100, 200]
     np.testing.assert_array_equal(np.asarray(rest.state.w), np.asarray(full.state.w))
+    again = train(toy.init_fn, toy.step_fn, data, dataclasses.replace(CFG, eval_every=100),
+                  seeds=[0, 1], run_dir=run_dir, eval_fn=eval_fn)  # finished: evaluates, trains nothing
+    assert again.steps_done == 200 and calls[-1] == 200 and any("eval/w0" in r for r in again.history)
+    logged = [(r["step"], r["run"]) for r in read_csv(os.path.join(run_dir, "train_eval.csv"))]
+    assert logged == [(s, r) for s in (50, 100, 200) for r in (0, 1)]  # no step logged twice
     roomy = train(toy.init_fn, toy.step_fn, data, dataclasses.replace(CFG, time_limit_s=1e6), seeds=[0, 1])
     assert roomy.steps_done == 200
     with pytest.raises(ConfigError):
