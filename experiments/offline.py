@@ -637,6 +637,18 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         **extra,
     }
     path = os.path.join(results_dir, f"{tag}.json")
+    # a resumed run keeps the record of the calls before it (same run dir): total wall-clock
+    prev_calls = []
+    if res.resumed_from > 0 and os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if old.get("run_dir") == run_dir:
+            prev_calls = list(old.get("calls", []))
+    payload["calls"] = prev_calls + [{"call": len(prev_calls) + 1, "resumed_from": int(res.resumed_from),
+                                      "updates_reached": int(res.steps_done), "wall_clock_s": wall,
+                                      "time_limit_s": float(cfg.time_limit), "device": device_name(),
+                                      "date": payload["date"]}]
+    payload["wall_clock_s_total"] = float(sum(c["wall_clock_s"] for c in payload["calls"]))
     with open(path, "w") as f:
         json.dump(payload, f, indent=1, default=_json_default)
     print(f"[offline] {spec.dataset_name} {tag}: success {100 * np.mean(final_success):.1f} +- "

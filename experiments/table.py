@@ -89,7 +89,7 @@ def other_table(rows: list[dict]) -> str:
         return ""
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
     for r in sorted(other, key=lambda r: (r["env"], r["tag"])):
-        wall = r.get("wall_clock_s")
+        wall = r.get("wall_clock_s_total", r.get("wall_clock_s"))
         lines.append(f"| {r['env']} | {r['tag']} | {cell(r['final_success'])} | {len(r['final_success'])} | "
                      f"{r.get('device', '?')} | {wall:.0f} |" if wall is not None else
                      f"| {r['env']} | {r['tag']} | {cell(r['final_success'])} | {len(r['final_success'])} | "
@@ -98,11 +98,15 @@ def other_table(rows: list[dict]) -> str:
 
 
 def details(rows: list[dict]) -> str:
-    lines = ["| Environment | Method | Device | Wall-clock (s) | Command |", "|---|---|---|---|---|"]
+    """One row per results file; wall-clock summed over every call of a resumed run."""
+    lines = ["| Environment | Method | Device | Updates | Calls | Wall-clock (s) | Command (last call) |",
+             "|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["env"], r["tag"])):
-        wall = r.get("wall_clock_s")
-        lines.append(f"| {r['env']} | {r['tag']} | {r.get('device', '?')} | "
-                     f"{'-' if wall is None else f'{wall:.0f}'} | `{r.get('command', '')}` |")
+        wall = r.get("wall_clock_s_total", r.get("wall_clock_s"))
+        upd = r.get("updates_done")
+        lines.append(f"| {r['env']} | {r['tag']} | {r.get('device', '?')} | {'-' if upd is None else upd} | "
+                     f"{len(r.get('calls', [])) or 1} | {'-' if wall is None else f'{wall:.0f}'} | "
+                     f"`{r.get('command', '')}` |")
     return "\n".join(lines)
 
 

@@ -118,3 +118,6 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
     done = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
     assert done["updates_done"] == 40 and done["stopped_by_time_limit"] is False
     assert done["curves"]["step"] == [10, 20, 30, 40]  # the cut call's evaluation is kept
+    assert [c["updates_reached"] for c in done["calls"]] == [10, 40]  # both calls on record
+    assert done["wall_clock_s_total"] == pytest.approx(sum(c["wall_clock_s"] for c in done["calls"]))
+    assert "| bc | cpu" in table.render(res) and "| 40 | 2 |" in table.render(res)
