@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from opal_jax.data.relabel import LatentWindows, Transitions, sample_latent_windows, sample_transitions
+from opal_jax.agents.common import init_fn_with_hparams, transition_step_fn
+from opal_jax.data.relabel import LatentWindows, Transitions, sample_latent_windows
 from opal_jax.errors import ConfigError
 from opal_jax.nets.actors import GaussianActor
 
@@ -92,20 +93,13 @@ def update(state: BCState, batch: Transitions, cfg: BCConfig) -> tuple[BCState, 
 
 
 def make_step_fn(cfg: BCConfig) -> Callable:
-    from opal_jax.train.sharding import shard_batch
-
-    def step_fn(state, data: Transitions, key):
-        # shard_batch: split the batch over a 'data' mesh axis when the trainer runs on one
-        return update(state, shard_batch(sample_transitions(data, key, cfg.batch_size)), cfg)
-
-    return step_fn
+    """`step_fn(state, data, key)` for `train/loop.train`: one update on a sampled batch."""
+    return transition_step_fn(update, cfg, update_takes_key=False)
 
 
 def make_init_fn(cfg: BCConfig, hparams: BCHparams | None = None) -> Callable:
-    def init_fn(key, hp=None):
-        return init(key, cfg, hparams if hp is None else hp)
-
-    return init_fn
+    """`init_fn(key)` (or `init_fn(key, hparams)` for hyperparameter sweeps)."""
+    return init_fn_with_hparams(init, cfg, hparams)
 
 
 def policy_fn(cfg: BCConfig, deterministic: bool = True) -> Callable:

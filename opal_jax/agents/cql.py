@@ -36,7 +36,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from opal_jax.data.relabel import Transitions, sample_transitions
+from opal_jax.agents.common import init_fn_with_hparams, transition_step_fn
+from opal_jax.data.relabel import Transitions
 from opal_jax.errors import ConfigError
 from opal_jax.nets.actors import GaussianActor
 from opal_jax.nets.critics import QEnsemble
@@ -295,25 +296,13 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
 
 
 def make_step_fn(cfg: CQLConfig) -> Callable:
-    """`step_fn(state, data: Transitions, key)` for `train/loop.py`: sample a batch, update."""
-
-    from opal_jax.train.sharding import shard_batch
-
-    def step_fn(state: CQLState, data: Transitions, key: jax.Array):
-        k_batch, k_update = jax.random.split(key)
-        # shard_batch: split the batch over a 'data' mesh axis when the trainer runs on one
-        return update(state, shard_batch(sample_transitions(data, k_batch, cfg.batch_size)), k_update, cfg)
-
-    return step_fn
+    """`step_fn(state, data, key)` for `train/loop.train`: one update on a sampled batch."""
+    return transition_step_fn(update, cfg, update_takes_key=True)
 
 
 def make_init_fn(cfg: CQLConfig, hparams: CQLHparams | None = None) -> Callable:
     """`init_fn(key)` (or `init_fn(key, hparams)` for hyperparameter sweeps)."""
-
-    def init_fn(key, hp=None):
-        return init(key, cfg, hparams if hp is None else hp)
-
-    return init_fn
+    return init_fn_with_hparams(init, cfg, hparams)
 
 
 def policy_fn(cfg: CQLConfig, deterministic: bool = True) -> Callable:
