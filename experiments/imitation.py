@@ -345,25 +345,19 @@ def demo_windows(demos_ds, c: int):
 
 
 @dataclasses.dataclass(frozen=True)
-class ImitationConfig:
-    """Few-shot imitation: BC+OPAL vs BC (paper Table 2)."""
+class DataAndPrimitivesConfig:
+    """The flags `imitation` and `online` share: where the undirected data and the primitives
+    come from (loaded, or collected / pre-trained here when missing)."""
 
-    env: str = "antmaze-medium-diverse"
-    """Env / dataset name."""
-    num_demos: int = 10
-    """Successful expert demonstrations (paper: 10)."""
-    seeds: str = "0"
-    """Comma-separated seeds, trained together in one vmapped jit."""
-    methods: str = "bc_opal,bc_pretrained,bc"
-    """Which of bc_opal, bc_pretrained, bc to run."""
     dataset: str | None = None
-    """Undirected dataset (default data/<env>-diverse.hdf5): primitives and the BC pre-training."""
+    """Undirected dataset (default data/<env>-diverse.hdf5): the primitives (if pre-trained
+    here) and the dataset baselines (BC pre-training, SAC+BC)."""
     num_transitions: int = 0
     """If the dataset file is missing, collect this many transitions here (envs/datagen.py)."""
     data_seed: int = 0
     """Seed of that collection."""
     primitives: str | None = None
-    """Saved Primitives directory (default runs/<env>/primitives); pre-trained there if missing."""
+    """Saved Primitives directory (default runs/<env>-diverse/primitives); pre-trained there if missing."""
     c: int = 10
     """Primitive length (pre-training only)."""
     latent_dim: int = 8
@@ -374,6 +368,26 @@ class ImitationConfig:
     """Encoder GRU layers (pre-training only)."""
     opal_steps: int = 20_000
     """OPAL updates when pre-training here."""
+
+    def primitive_settings(self, env_id: str) -> PrimitiveSettings:
+        """`--primitives` (default runs/<env_id>/primitives) and the pre-training sizes."""
+        return PrimitiveSettings(path=self.primitives or os.path.join("runs", env_id, "primitives"), c=self.c,
+                                 latent_dim=self.latent_dim, hidden=self.opal_hidden, gru_layers=self.gru_layers,
+                                 steps=self.opal_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImitationConfig(DataAndPrimitivesConfig):
+    """Few-shot imitation: BC+OPAL vs BC (paper Table 2)."""
+
+    env: str = "antmaze-medium-diverse"
+    """Env / dataset name."""
+    num_demos: int = 10
+    """Successful expert demonstrations (paper: 10)."""
+    seeds: str = "0"
+    """Comma-separated seeds, trained together in one vmapped jit."""
+    methods: str = "bc_opal,bc_pretrained,bc"
+    """Which of bc_opal, bc_pretrained, bc to run."""
     policy_hidden: tuple[int, ...] = (256, 256, 256)
     """Task policy and BC actor widths (paper: 3x256)."""
     bc_steps: int = 5_000
@@ -469,9 +483,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
 
     if "bc_opal" in methods:
         t0 = time.time()
-        prim = get_primitives(PrimitiveSettings(
-            path=cfg.primitives or os.path.join("runs", env_id, "primitives"), c=cfg.c, latent_dim=cfg.latent_dim,
-            hidden=cfg.opal_hidden, gru_layers=cfg.gru_layers, steps=cfg.opal_steps), dataset, cfg.progress)
+        prim = get_primitives(cfg.primitive_settings(env_id), dataset, cfg.progress)
         c = prim.c
         win = demo_windows(demo_ds, c)
         key = None if cfg.label == "mean" else jax.random.PRNGKey(cfg.demo_seed + 1)

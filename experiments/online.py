@@ -34,7 +34,7 @@ import numpy as np
 import optax
 
 from experiments.imitation import (
-    PrimitiveSettings,
+    DataAndPrimitivesConfig,
     cached_env,
     device_name,
     get_primitives,
@@ -49,7 +49,7 @@ METHODS = ("sac_opal", "sac", "sac_bc")
 
 
 @dataclasses.dataclass(frozen=True)
-class OnlineExpConfig:
+class OnlineExpConfig(DataAndPrimitivesConfig):
     """Online RL: SAC+OPAL vs SAC and SAC+BC (paper Table 3)."""
 
     env: str = "antmaze-medium"
@@ -60,24 +60,6 @@ class OnlineExpConfig:
     """Comma-separated seeds, trained together in one vmapped jit."""
     methods: str = "sac_opal,sac,sac_bc"
     """Which of sac_opal, sac, sac_bc to run."""
-    dataset: str | None = None
-    """Undirected dataset (default data/<env>-diverse.hdf5): primitives (if pre-trained here) and SAC+BC."""
-    num_transitions: int = 0
-    """If the dataset file is missing, collect this many transitions here (envs/datagen.py)."""
-    data_seed: int = 0
-    """Seed of that collection."""
-    primitives: str | None = None
-    """Saved Primitives directory (default runs/<env>-diverse/primitives); pre-trained there if missing."""
-    c: int = 10
-    """Primitive length (pre-training only)."""
-    latent_dim: int = 8
-    """dim z (pre-training only)."""
-    opal_hidden: int = 200
-    """OPAL width H (pre-training only)."""
-    gru_layers: int = 4
-    """Encoder GRU layers (pre-training only)."""
-    opal_steps: int = 20_000
-    """OPAL updates when pre-training here."""
     env_steps: int = 2_500_000
     """Low-level env steps per seed (paper: 2.5e6 medium, 17.5e6 large)."""
     num_envs: int = 1024
@@ -317,9 +299,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
 
     prim = None
     if "sac_opal" in methods:
-        prim = get_primitives(PrimitiveSettings(
-            path=cfg.primitives or os.path.join("runs", env_id, "primitives"), c=cfg.c, latent_dim=cfg.latent_dim,
-            hidden=cfg.opal_hidden, gru_layers=cfg.gru_layers, steps=cfg.opal_steps), dataset, cfg.progress)
+        prim = get_primitives(cfg.primitive_settings(env_id), dataset, cfg.progress)
     written, results = {}, {}
     for method in methods:
         r = run_method(cfg, method, seeds, prim, dataset)
