@@ -15,6 +15,11 @@ Recipe (D4RL's `generate_ant_maze_datasets.py`, SPEC §5):
 - `infos/qpos`, `infos/qvel` are the physics state at `observations[t]`; `next_observations` is
   stored too, so the last step of every episode has its successor.
 
+"play" (`<robot>-<maze>-play`): the same, except that starts and commanded goals are drawn
+from a fixed list of cells (`Maze.play_cells`: the dead ends and junctions, the reset cell
+and the evaluation goal cell) instead of every free cell; the robot still walks the planner's path
+between them, so the data cover the corridors but only a few turning points.
+
 Deterministic given the seed: the key of step t of episode e is fold_in(fold_in(key, e), t), so
 the data do not depend on how many envs run in parallel or on the chunk size.
 """
@@ -43,7 +48,7 @@ class CollectConfig:
     """`python -m opal_jax data generate` flags."""
 
     env: str = "pointmaze-umaze-diverse"
-    """dataset name <robot>-<maze>-diverse (or an env name)."""
+    """dataset name <robot>-<maze>-diverse|play (or an env name: diverse)."""
     num_transitions: int = 1_000_000
     """rows in the file (the last episode is cut short if needed)."""
     seed: int = 0
@@ -71,9 +76,10 @@ class _Carry:
     goal: jax.Array  # (2,) commanded goal
 
 
-def _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg: CollectConfig, base_key):
+def _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg: CollectConfig, base_key,
+              protocol: str = "diverse"):
     maze = env.maze
-    free_xy = jnp.asarray(maze.cell_to_xy(maze.free_cells))
+    free_xy = jnp.asarray(maze.cell_to_xy(maze.play_cells if protocol == "play" else maze.free_cells))
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
 
     def random_cell_xy(key):
@@ -116,7 +122,8 @@ def _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg: Colle
 def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=None, controller_params=None,
             action_noise: float = 0.2, episode_length: int = 1000, num_envs: int = 1000, chunk: int = 100,
             terminals: Literal["goal", "none"] = "goal", progress: bool = True):
-    """Collect a diverse dataset -> (Dataset, metadata dict). See the module docstring."""
+    """Collect a diverse (or play, by the name's protocol) dataset -> (Dataset, metadata dict).
+    See the module docstring."""
     from opal_jax.data import Dataset
 
     if num_transitions < 1:
@@ -139,7 +146,8 @@ def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=No
     batch = math.ceil(n_episodes / rounds)
     key_goal, key_data = jax.random.split(jax.random.PRNGKey(seed))
     eval_goal = env.sample_goal(key_goal)
-    reset, run_chunk = _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg, key_data)
+    protocol = spec.protocol or "diverse"
+    reset, run_chunk = _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg, key_data, protocol)
 
     chunks_per_episode = episode_length // chunk
     bar = None
@@ -174,7 +182,7 @@ def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=No
                "qvel": flat["qvel"].astype(np.float32)},
         next_observations=flat["next_observations"], action_low=env.action_low, action_high=env.action_high,
         source=f"<collect {env_name} seed={seed}>")
-    metadata = {"env": spec.env_name, "dataset": spec.dataset_name, "protocol": "diverse", "seed": int(seed),
+    metadata = {"env": spec.env_name, "dataset": spec.dataset_name, "protocol": protocol, "seed": int(seed),
                 "eval_goal": np.asarray(eval_goal, np.float32), "action_noise": float(action_noise),
                 "episode_length": int(episode_length), "terminals": terminals,
                 "controller": type(controller).__name__, "generated_by": "opal_jax.envs.datagen"}

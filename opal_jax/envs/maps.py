@@ -116,6 +116,19 @@ class Maze:
         idx[tuple(self.free_cells.T)] = np.arange(len(self.free_cells), dtype=np.int32)
         return idx
 
+    @functools.cached_property
+    def play_cells(self) -> np.ndarray:
+        """(P, 2) int32, row-major: the cells of the "play" protocol's fixed start/goal list —
+        every dead end and junction (a free cell with one, or three or more, free
+        4-neighbours), the reset cell and the evaluation goal cell (umaze 2, medium 8, large 12
+        cells). D4RL's play data use hand-picked locations; ours follow one rule for every map."""
+        def degree(c):
+            return sum(self.is_free((c[0] + di, c[1] + dj)) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+
+        turns = [(int(c[0]), int(c[1])) for c in self.free_cells if degree(c) != 2]
+        cells = sorted(set(turns) | {tuple(self.reset_cell), tuple(self.eval_goal_cell)})
+        return np.array(cells, dtype=np.int32).reshape(-1, 2)
+
     def is_free(self, cell) -> bool:
         i, j = cell
         h, w = self.shape

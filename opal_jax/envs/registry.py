@@ -21,7 +21,7 @@ from opal_jax.envs import maps
 from opal_jax.errors import ConfigError
 
 ROBOTS = ("pointmaze", "antmaze")
-PROTOCOLS = ("diverse",)
+PROTOCOLS = ("diverse", "play")
 _ENV_CLASSES = {"pointmaze": ("opal_jax.envs.pointmaze", "PointMaze"),
                 "antmaze": ("opal_jax.envs.antmaze", "AntMaze")}
 
@@ -30,7 +30,7 @@ _ENV_CLASSES = {"pointmaze": ("opal_jax.envs.pointmaze", "PointMaze"),
 class EnvSpec:
     robot: str
     maze: str
-    protocol: str | None = None  # dataset collection protocol, e.g. 'diverse'
+    protocol: str | None = None  # dataset collection protocol: 'diverse' or 'play'
 
     @property
     def env_name(self) -> str:

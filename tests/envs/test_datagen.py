@@ -82,3 +82,24 @@ def test_deterministic_and_independent_of_batching(generated):
         np.testing.assert_array_equal(ds.actions, f["actions"][:])
         np.testing.assert_array_equal(ds.infos["goal"], f["infos/goal"][:])
         np.testing.assert_array_equal(meta["eval_goal"], f["metadata/eval_goal"][:])
+
+
+def test_play_cells_are_dead_ends_junctions_reset_and_goal():
+    um, med = maps.get_maze("umaze"), maps.get_maze("medium")
+    assert um.play_cells.tolist() == [[1, 1], [3, 1]]  # the U's two ends = reset and goal cells
+    cells = {tuple(c) for c in med.play_cells.tolist()}
+    assert len(cells) == 8 and med.reset_cell in cells and med.eval_goal_cell in cells
+    assert (2, 2) in cells and (6, 5) in cells  # a junction and the dead end
+    assert all(med.is_free(c) for c in cells) and (1, 2) not in cells  # (1, 2): a plain corridor cell
+
+
+def test_play_protocol_starts_and_goals_come_from_the_play_cells():
+    maze = maps.get_maze("medium")
+    ds, meta = datagen.collect("pointmaze-medium-play", 600, seed=1, num_envs=3, episode_length=200,
+                               chunk=100, progress=False)
+    assert meta["protocol"] == "play" and meta["dataset"] == "pointmaze-medium-play"
+    play = {tuple(c) for c in maze.play_cells.tolist()}
+    starts = ds.observations[::200, :2]
+    goal_cells = {tuple(c) for c in maze.xy_to_cell(ds.infos["goal"]).tolist()}
+    assert {tuple(c) for c in maze.xy_to_cell(starts).tolist()} <= play
+    assert goal_cells <= play and len(goal_cells) >= 2  # several of the fixed cells serve as goals
