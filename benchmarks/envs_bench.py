@@ -72,8 +72,10 @@ def bench_cpu_mujoco(env, steps: int) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def run(quick: bool = False, envs: list[str] | None = None) -> list[dict]:
-    """Rows {what, env, batch, steps_per_s, device, steps_timed}."""
+def run(quick: bool = False, envs: list[str] | None = None, batches: tuple[int, ...] | None = None,
+        steps: int | None = None, reps: int | None = None) -> list[dict]:
+    """Rows {what, env, batch, steps_per_s, device, steps_timed}. `steps` (env steps per timed
+    call) and `reps` override the defaults, e.g. few steps for 4 096 ants on a CPU."""
     from opal_jax.envs.registry import make_env
 
     if envs is None:
@@ -85,7 +87,8 @@ def run(quick: bool = False, envs: list[str] | None = None) -> list[dict]:
                 envs.append("antmaze-medium")
         except ImportError:
             pass
-    batches = (1, 256) if quick else (1, 256, 4096)
+    if batches is None:
+        batches = (1, 256) if quick else (1, 256, 4096)
     rows = []
     for name in envs:
         env = make_env(name, terminate_on_success=False, start="random")
@@ -95,10 +98,10 @@ def run(quick: bool = False, envs: list[str] | None = None) -> list[dict]:
                      "steps_timed": cpu_steps})
         print(json.dumps(rows[-1]), flush=True)
         for b in batches:
-            steps = (20 if b >= 256 else 50) if quick else (100 if b <= 256 else 50)
+            n = steps or ((20 if b >= 256 else 50) if quick else (100 if b <= 256 else 50))
             rows.append({"what": f"mjx/{name}", "env": name, "batch": b,
-                         "steps_per_s": bench_mjx(env, b, steps, reps=2 if quick else 3), "device": _device(),
-                         "steps_timed": b * steps})
+                         "steps_per_s": bench_mjx(env, b, n, reps=reps or (2 if quick else 3)), "device": _device(),
+                         "steps_timed": b * n})
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -107,9 +110,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--envs", nargs="*", default=None)
+    p.add_argument("--batches", default=None, help="comma-separated parallel envs (default 1,256,4096)")
+    p.add_argument("--steps", type=int, default=None, help="env steps per timed call")
+    p.add_argument("--reps", type=int, default=None, help="timed calls (the median is reported)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
-    rows = run(args.quick, args.envs)
+    batches = tuple(int(b) for b in args.batches.split(",")) if args.batches else None
+    rows = run(args.quick, args.envs, batches, args.steps, args.reps)
     for r in rows:
         print(f"{r['what']:<36} batch {r['batch']:>5}  {r['steps_per_s']:>12,.0f} env steps/s  {r['device']}")
     if args.out:
