@@ -235,9 +235,8 @@ def describe(mesh: Mesh | None) -> str:
 def synthetic_job(learner: str, batch_size: int, hidden: int, gru_layers: int = 1, num_cql_actions: int = 10,
                   seed: int = 0):
     """(cfg, init_fn, step_fn, data) of a real learner on random data of antmaze's sizes (ds=29,
-    da=8, dz=8), its sampled batch passed through `shard_batch`: OPAL's own make_step_fn (which
-    calls it); for CQL, make_step_fn plus the hook (tests/train/test_sharding_multidevice.py
-    checks that this traces to cql.make_step_fn's program on one device). Nothing is downloaded."""
+    da=8, dz=8), with the learner's own make_step_fn, which passes its sampled batch through
+    `shard_batch`. Nothing is downloaded."""
     import jax.numpy as jnp
 
     rng = np.random.default_rng(seed)
@@ -254,7 +253,7 @@ def synthetic_job(learner: str, batch_size: int, hidden: int, gru_layers: int = 
         return cfg, (lambda key: opal.init(key, cfg)), opal.make_step_fn(cfg), data  # calls shard_batch
     if learner == "cql":
         from opal_jax.agents import cql
-        from opal_jax.data.relabel import Transitions, sample_transitions
+        from opal_jax.data.relabel import Transitions
 
         m = 10_000
         cfg = cql.CQLConfig(obs_dim=ds, action_dim=dz, batch_size=batch_size, num_cql_actions=num_cql_actions,
@@ -267,11 +266,7 @@ def synthetic_job(learner: str, batch_size: int, hidden: int, gru_layers: int = 
             dones=(rng.uniform(size=m) < 0.01).astype(np.float32),
             discount_sum=np.ones(m, np.float32)))
 
-        def step_fn(state, data, key):  # cql.make_step_fn with the hook (until cql.py calls it)
-            k_batch, k_update = jax.random.split(key)
-            return cql.update(state, shard_batch(sample_transitions(data, k_batch, cfg.batch_size)), k_update, cfg)
-
-        return cfg, cql.make_init_fn(cfg), step_fn, data
+        return cfg, cql.make_init_fn(cfg), cql.make_step_fn(cfg), data  # calls shard_batch
     raise ConfigError(f"--learner must be 'opal' or 'cql', got {learner!r}")
 
 

@@ -235,7 +235,7 @@ def test_real_update_data_parallel_equals_one_device(learner, runs, layout):
     agent = pytest.importorskip(f"opal_jax.agents.{learner}")
     cfg, init_fn, step_fn, data = sharding.synthetic_job(learner, batch_size=8, hidden=8, gru_layers=1,
                                                          num_cql_actions=2)
-    # the hooked step is the learner's own make_step_fn plus shard_batch (identity here: no mesh)
+    # the job steps with the learner's own make_step_fn, which calls shard_batch (identity here: no mesh)
     assert same_program(step_fn, agent.make_step_fn(cfg), init_fn, data)
     assert calls_shard_batch(step_fn, init_fn, data, mesh(*layout))
     one, dp = compare_on_mesh(init_fn, step_fn, data, runs, mesh(*layout))
