@@ -251,25 +251,32 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
 
 
+def evaluate_on_maze(maze: str, controller: Controller, params, cfg: ExpertConfig) -> tuple[dict, dict]:
+    """(summary, evaluator output) of controller + planner on `maze`: `cfg.eval_episodes`
+    episodes from random start cells to random goal cells, `cfg.eval_horizon` steps."""
+    t0 = time.time()
+    run = jax.jit(make_maze_evaluator(maze, controller, cfg.eval_episodes, cfg.eval_horizon))
+    out = jax.device_get(run(params, jax.random.PRNGKey(cfg.seed + 1)))
+    success = np.asarray(out["success"]) > 0
+    steps = np.asarray(out["steps"])
+    summary = {"maze": maze, "task": "random start cell, random goal cell + U[0,1)^2, planner waypoints",
+               "episodes": int(success.size), "horizon": cfg.eval_horizon,
+               "success_rate": float(success.mean()),
+               "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
+               "final_distance_mean": float(np.mean(out["final_distance"])),
+               "seconds_incl_compile": round(time.time() - t0, 1)}
+    return summary, out
+
+
 def evaluate_controller(cfg: ExpertConfig, argv: list[str] | None = None) -> list[dict]:
     """Success of the saved controller + planner on each maze of `cfg.eval_maze` (random start
     and goal cells, `eval_horizon` steps); one JSON per maze under `cfg.out`."""
     controller, params = load_controller(path=cfg.weights)
     rows = []
     for maze in [m for m in cfg.eval_maze.split(",") if m]:
-        t0 = time.time()
-        run = jax.jit(make_maze_evaluator(maze, controller, cfg.eval_episodes, cfg.eval_horizon))
-        out = jax.device_get(run(params, jax.random.PRNGKey(cfg.seed + 1)))
-        success = np.asarray(out["success"]) > 0
-        steps = np.asarray(out["steps"])
+        summary, _ = evaluate_on_maze(maze, controller, params, cfg)
         row = {"command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
-               "device": _device(), "weights": cfg.weights, "maze": maze,
-               "task": "random start cell, random goal cell + U[0,1)^2, planner waypoints",
-               "episodes": int(success.size), "horizon": cfg.eval_horizon, "seed": cfg.seed,
-               "success_rate": float(success.mean()),
-               "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
-               "final_distance_mean": float(np.mean(out["final_distance"])),
-               "seconds_incl_compile": round(time.time() - t0, 1),
+               "device": _device(), "weights": cfg.weights, **summary, "seed": cfg.seed,
                "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
         with open(os.path.join(cfg.out, f"controller_eval_{maze}.json"), "w") as f:
             json.dump(row, f, indent=1)
@@ -334,12 +341,7 @@ def main(argv: list[str] | None = None) -> int:
 
     controller = Controller(tuple(cfg.hidden_sizes))
     params = (state.policy_params, state.obs_stats)
-    t_eval = time.time()
-    run = jax.jit(make_maze_evaluator(cfg.eval_maze, controller, cfg.eval_episodes, cfg.eval_horizon))
-    out = jax.device_get(run(params, jax.random.PRNGKey(cfg.seed + 1)))
-    eval_seconds = time.time() - t_eval
-    success = np.asarray(out["success"]) > 0
-    steps = np.asarray(out["steps"])
+    eval_summary, out = evaluate_on_maze(cfg.eval_maze, controller, params, cfg)
     tail = history[-min(5, len(history)):]
     result = {
         "command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
@@ -353,19 +355,14 @@ def main(argv: list[str] | None = None) -> int:
         "train_env_steps_per_s": round(float(np.mean([r["steps_per_s"] for r in tail])), 0),
         "final_train_metrics": {k: tail[-1][k] for k in ("reward", "episode_return", "progress", "reached")
                                 if k in tail[-1]},
-        "eval": {"maze": cfg.eval_maze, "task": "random start cell, random goal cell + U[0,1)^2, planner waypoints",
-                 "episodes": int(success.size), "horizon": cfg.eval_horizon,
-                 "success_rate": float(success.mean()),
-                 "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
-                 "final_distance_mean": float(np.mean(out["final_distance"])),
-                 "seconds_incl_compile": round(eval_seconds, 1)},
+        "eval": eval_summary,
         "wall_clock_seconds": round(time.time() - t_start, 1),
     }
     for path in {cfg.results, os.path.join(cfg.out, "ant_controller.json")}:
         with open(path, "w") as f:
             json.dump(result, f, indent=1)
     np.savez(os.path.join(cfg.out, "eval_trajectories.npz"), xy=np.asarray(out["xy"]), goal=np.asarray(out["goal"]),
-             success=success)
+             success=np.asarray(out["success"]) > 0)
     print(json.dumps({k: result[k] for k in ("updates", "env_steps", "train_seconds", "train_env_steps_per_s",
                                              "eval")}, indent=1), flush=True)
     return 0
