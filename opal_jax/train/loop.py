@@ -277,7 +277,7 @@ def train(
     step = start
     t_begin = time.perf_counter()
     eval_times: list[float] = []
-    evaluated_at: list[int] = []
+    last_eval_at = None  # step of the latest evaluation of this call
     chunk_times: list[float] = []
 
     def out_of_time() -> bool:
@@ -293,12 +293,13 @@ def train(
             logger.write(rows)
 
     def do_eval(at: int) -> None:
+        nonlocal last_eval_at
         if eval_fn is None:
             return
         t_eval = time.perf_counter()
         out = {k: np.asarray(v) for k, v in eval_fn(state, at).items()}
         eval_times.append(time.perf_counter() - t_eval)
-        evaluated_at.append(at)
+        last_eval_at = at
         # re-evaluating a step an earlier call already logged (a finished run called again) is
         # returned in `history` but not written to the CSV twice
         record([{"step": at, "run": r, **{f"eval/{k}": float(v[r]) for k, v in out.items()}}
@@ -340,7 +341,7 @@ def train(
                        + ("; the same call resumes from here" if ckpt is not None else ""))
                 bar.write(msg) if bar is not None else print(msg, flush=True)
                 break
-        if (start < total or eval_fn is not None) and step not in evaluated_at:
+        if (start < total or eval_fn is not None) and step != last_eval_at:
             do_eval(step)
         if ckpt is not None and (ckpt.latest_step() or 0) < step:
             ckpt.save(step, state)
