@@ -5,8 +5,8 @@
 # machine is warm), then runs the methods ONE AFTER ANOTHER, each `offline` call with
 # --time-limit <seconds>; repeating the call on a warm machine resumes every phase from the
 # checkpoints under runs/gpu/<env> (OPAL pretraining and fine-tuning are not redone).
-# Do not start the methods side by side: five processes sharing one H100 ran IQL at 210
-# updates/s per seed instead of 4 970 alone (2026-12-13, docs/BENCHMARKS.md).
+# Do not start the methods side by side: with five processes sharing one H100 an evaluation took
+# 209 s instead of 9 s (2026-12-13, docs/BENCHMARKS.md).
 # Results, logs and the training CSVs come back as tarballs in $OUT (seed 0's primitives too,
 # ~10 MB). Run from the repo root on the device machine (the `run` tool, carry=[".whl"]).
 set -u
