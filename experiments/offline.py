@@ -184,6 +184,9 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         raise ConfigError(f"--z-mode must be 'mean' or 'sample', got {out.z_mode!r}")
     if out.z_bound not in ("tanh", "none"):
         raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
+    for k in ("time_limit", "eval_reserve"):
+        if getattr(out, k) < 0:
+            raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
         if getattr(out, k) is None or getattr(out, k) < 1:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")
