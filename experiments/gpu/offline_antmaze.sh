@@ -7,6 +7,9 @@
 # checkpoints under runs/gpu/<env> (OPAL pretraining and fine-tuning are not redone).
 # Do not start the methods side by side: with five processes sharing one H100 an evaluation took
 # 209 s instead of 9 s (2026-12-13, docs/BENCHMARKS.md).
+# PRETRAIN=SECONDS:UPDATES first pretrains OPAL for the 4 seeds in its own time-limited run
+# (runs/gpu/<env>/opal, paper-size nets, batch 256; skipped once its summary.json exists) and
+# hands it to cql_opal with --primitives, so pretraining is not capped by the preset's 20k updates.
 # Results, logs and the training CSVs come back as tarballs in $OUT (seed 0's primitives too,
 # ~10 MB). Run from the repo root on the device machine (the `run` tool, carry=[".whl"]).
 set -u
@@ -20,16 +23,28 @@ export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
 [ -f "$DATA" ] || python3 -m opal_jax data generate --env "$ENV" --seed 0 --out "$DATA" 2>&1 | tail -3
 echo "data ready after $(( $(date +%s) - T0 )) s"
+OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
+if [ -n "${PRETRAIN:-}" ]; then
+  [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds 0,1,2,3 --paper \
+    --batch-size 256 --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
+    --eval-every 10000 --checkpoint-every 5000 --no-plots --no-progress --run-dir "$OPAL_DIR" \
+    > "runs/gpu/logs/${ENV}_pretrain.log" 2>&1
+  tail -5 "runs/gpu/logs/${ENV}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4
+  PRIM_ARGS="--primitives $OPAL_DIR"
+  tar czf "$OUT/primitives_seed0.tgz" "$OPAL_DIR/primitives/seed_0" "$OPAL_DIR"/*.csv "$OPAL_DIR"/*.json
+fi
+echo "primitives ready after $(( $(date +%s) - T0 )) s"
 for mt in $PLAN; do
   m=${mt%%:*}; t=${mt##*:}
   case $m in bc) N=100000;; *) N=1000000;; esac
+  case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
   timeout $(( t + 60 )) python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 \
-    --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "runs/gpu/$ENV" \
+    $P --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "runs/gpu/$ENV" \
     --no-progress >> "runs/gpu/logs/${ENV}_$m.log" 2>&1
   grep -E "^\[" "runs/gpu/logs/${ENV}_$m.log" | tail -3
 done
 tar czf "$OUT/results.tgz" runs/gpu/results runs/gpu/logs
 find runs/gpu/"$ENV" -name "*.csv" -print0 | tar czf "$OUT/csv.tgz" --null -T -
 P=runs/gpu/$ENV/cql_opal/pretrain/primitives/seed_0
-[ -d "$P" ] && tar czf "$OUT/primitives_seed0.tgz" "$P"
+[ -d "$P" ] && [ ! -f "$OUT/primitives_seed0.tgz" ] && tar czf "$OUT/primitives_seed0.tgz" "$P"
 echo "call took $(( $(date +%s) - T0 )) s"; ls -la "$OUT"

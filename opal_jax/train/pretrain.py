@@ -47,6 +47,9 @@ class PretrainConfig:
     """Held-out NLL/KL every this many updates (0: only at the end)."""
     checkpoint_every: int = 1000
     """Checkpoint every this many updates (0: only at the end); needs run_dir."""
+    time_limit: float = 0.0
+    """Wall-clock budget of this call in seconds (0: none): stop at a chunk boundary in time,
+    checkpoint, save the primitives reached so far; the same command resumes."""
     val_fraction: float = 0.1
     """Fraction of episodes held out for validation (0: none)."""
     val_windows: int = 4096
@@ -195,7 +198,8 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
     tcfg = TrainConfig(num_steps=config.num_updates, log_every=config.log_every,
                        checkpoint_every=config.checkpoint_every if config.run_dir else 0,
                        eval_every=config.eval_every, progress=config.progress,
-                       tensorboard=config.tensorboard, desc="pretrain")
+                       tensorboard=config.tensorboard, desc="pretrain",
+                       time_limit_s=float(config.time_limit), eval_reserve_s=10.0)
     if config.run_dir:
         os.makedirs(config.run_dir, exist_ok=True)
         with open(os.path.join(config.run_dir, "opal_config.json"), "w") as f:
@@ -217,7 +221,8 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
 
 
 def _write_outputs(config: PretrainConfig, prims, seeds, result, val_batch) -> None:
-    summary = {"steps_per_second": result.steps_per_second, "runs": []}
+    summary = {"steps_per_second": result.steps_per_second, "steps_done": int(result.steps_done),
+               "num_updates": int(config.num_updates), "runs": []}
     last_eval = {}
     for row in result.history:
         if any(k.startswith("eval/") for k in row):

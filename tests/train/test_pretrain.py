@@ -84,3 +84,18 @@ def test_python_api_and_primitives_functions(tmp_path):
         P.Primitives.load(str(tmp_path / "nothing"))
     with pytest.raises(ConfigError):
         pt.pretrain(ds, pt.PretrainConfig(), no_such_option=1)
+
+
+def test_time_limit_saves_primitives_so_far_and_resumes(tmp_path):
+    data = _write_npz(str(tmp_path / "tiny.npz"))
+    run = str(tmp_path / "run")
+    # a budget no chunk fits in: one chunk runs, then it stops, checkpoints and saves
+    assert pt.main(["--dataset", data, "--num-updates", "30", "--run-dir", run, "--time-limit", "1e-6"] + TINY) == 0
+    summary = json.load(open(os.path.join(run, "summary.json")))
+    assert summary["steps_done"] == 5 and summary["num_updates"] == 30
+    assert os.path.exists(os.path.join(run, "primitives", "seed_0", "params.msgpack"))
+    # the same command without a limit resumes at step 5 and finishes
+    assert pt.main(["--dataset", data, "--num-updates", "30", "--run-dir", run] + TINY) == 0
+    assert json.load(open(os.path.join(run, "summary.json")))["steps_done"] == 30
+    steps = [r["step"] for r in read_csv(os.path.join(run, "pretrain.csv")) if r["run"] == 0]
+    assert steps == [5, 10, 15, 20, 25, 30]
