@@ -94,6 +94,9 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     """Evaluation episode length; None: the env's."""
     log_every: int = 10
     """Loop steps per jitted chunk."""
+    time_limit: float = 0.0
+    """Wall-clock seconds for each method's training loop (0: none). It stops at a chunk
+    boundary in time, evaluates and writes the results with the env steps reached."""
     out: str = "results"
     """Results root."""
     progress: bool = True
@@ -108,6 +111,8 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
         for name in ("env_steps", "num_envs", "updates_per_step", "evals", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.time_limit < 0:
+            raise ConfigError(f"--time-limit must be >= 0 seconds, got {self.time_limit}")
 
 
 def _primitives_decode(prim, obs, z, key):
@@ -238,7 +243,9 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
     log_every = min(cfg.log_every, iterations)
     eval_every = max(1, iterations // cfg.evals)
     res = train(init_fn, step_fn, data, TrainConfig(num_steps=iterations, log_every=log_every, eval_every=eval_every,
-                                                    progress=cfg.progress, desc=method), seeds, eval_fn=eval_fn,
+                                                    progress=cfg.progress, desc=method,
+                                                    time_limit_s=float(cfg.time_limit), eval_reserve_s=30.0),
+                seeds, eval_fn=eval_fn,
                 state=state)
     rows = [r for r in res.history if "eval/success" in r]
     steps = sorted({r["step"] for r in rows})
@@ -258,7 +265,8 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         "train_curves": {k: [[r[k] for r in train_rows if r["run"] == i] for i in range(len(seeds))]
                          for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior")
                          if train_rows and k in train_rows[0]},
-        "iterations": iterations, "updates_per_second": res.steps_per_second,
+        "iterations": iterations, "iterations_done": int(res.steps_done),
+        "stopped_by_time_limit": bool(res.steps_done < iterations), "updates_per_second": res.steps_per_second,
         "wall_clock_s": time.time() - t0,
     }
 

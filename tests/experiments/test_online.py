@@ -19,6 +19,8 @@ def test_bad_config():
         online.OnlineExpConfig(reward="shaped")
     with pytest.raises(ConfigError):
         online.OnlineExpConfig(num_envs=0)
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(time_limit=-1.0)
 
 
 def test_iterations_count_low_level_steps():
@@ -65,3 +67,15 @@ def test_tiny_cli_run(tmp_path):
         assert steps[0, -1] >= 0.5 * r["iterations"] * 4 * transitions_per_step
         assert np.all(np.isfinite(r["train_curves"]["critic_loss"]))
     assert (out / "pointmaze-umaze-diverse" / "online_dense.png").exists()
+
+
+def test_time_limit_stops_evaluates_and_reports(tmp_path):
+    """A budget no chunk fits in: one chunk of loop steps runs, then the final evaluation."""
+    cfg = online.OnlineExpConfig(env="pointmaze-umaze", reward="dense", env_steps=400, num_envs=4,
+                                 updates_per_step=1, batch_size=16, buffer_size=256, learning_starts=16,
+                                 actor_hidden=(16,), critic_hidden=(16,), evals=2, eval_episodes=2,
+                                 eval_horizon=20, log_every=5, time_limit=1e-6, progress=False)
+    r = online.run_method(cfg, "sac", [0, 1])
+    assert r["iterations"] == 100 and r["iterations_done"] == 5 and r["stopped_by_time_limit"]
+    assert r["curves"]["loop_step"] == [5] and len(r["final_success"]) == 2
+    assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]  # 5 loop steps x 4 envs, flat actions
