@@ -36,6 +36,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from opal_jax.agents import bc
 from opal_jax.errors import ConfigError
 
 # --------------------------------------------------------------------------- shared helpers
@@ -184,13 +185,6 @@ def get_primitives(settings: PrimitiveSettings, dataset_fn, progress: bool = Tru
 # ------------------------------------------------------------------------ Gaussian BC
 
 
-@struct.dataclass
-class BCState:
-    params: Any
-    opt_state: Any
-    steps: jax.Array
-
-
 def gaussian_policy(out_dim: int, hidden: tuple[int, ...]):
     """pi(y | s): MLP with a diagonal Gaussian head (task policy over z, or a BC actor whose mode is
     clipped to the action box at evaluation)."""
@@ -204,32 +198,17 @@ def _adam(lr):
 
 
 def make_bc(in_dim: int, out_dim: int, hidden: tuple[int, ...], lr: float, batch_size: int):
-    """Gaussian max-likelihood regression s -> y. data = {'x': (N, in_dim), 'y': (N, out_dim)}."""
+    """Gaussian max-likelihood regression s -> y (`agents.bc.net_update`) on
+    data = {'x': (N, in_dim), 'y': (N, out_dim)}. -> (net, init_fn, step_fn)."""
     net = gaussian_policy(out_dim, hidden)
-
-    def init_fn(key):
-        params = net.init(key, jnp.zeros((1, in_dim)))
-        return BCState(params, _adam(lr).init(params), jnp.zeros((), jnp.int32))
-
-    def step_fn(state, data, key):
-        idx = jax.random.randint(key, (batch_size,), 0, data["x"].shape[0])
-        x, y = data["x"][idx], data["y"][idx]
-
-        def loss(p):
-            dist = net.apply(p, x)
-            return -jnp.mean(dist.log_prob(y)), jnp.mean(jnp.square(dist.mode() - y))
-
-        (nll, mse), g = jax.value_and_grad(loss, has_aux=True)(state.params)
-        upd, opt = _adam(lr).update(g, state.opt_state, state.params)
-        return (BCState(optax.apply_updates(state.params, upd), opt, state.steps + 1),
-                {"nll": nll, "mse": mse})
-
-    return net, init_fn, step_fn
+    step = bc.make_net_step_fn(net, batch_size)
+    return net, lambda key: bc.init_net(key, net, in_dim, lr), lambda state, data, key: step(
+        state, (data["x"], data["y"]), key)
 
 
 @struct.dataclass
 class BCOpalState:
-    task: BCState
+    task: bc.BCState
     decoder: Any
     decoder_opt: Any
 
@@ -263,7 +242,7 @@ def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, ba
 
         nll, g = jax.value_and_grad(loss)(state.decoder)
         upd, opt = _adam(decoder_lr).update(g, state.decoder_opt, state.decoder)
-        on = state.task.steps < finetune_steps
+        on = state.task.step < finetune_steps
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(on, a, b), new, old)
         return (BCOpalState(task, keep(optax.apply_updates(state.decoder, upd), state.decoder),
                             keep(opt, state.decoder_opt)), {**m, "decoder_nll": nll})
@@ -518,7 +497,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             state = train(init_fn, step_fn, full, TrainConfig(cfg.pretrain_bc_steps, log_every(cfg.pretrain_bc_steps),
                                                               progress=cfg.progress, desc="bc pretrain"), seeds).state
             # a fresh optimiser for the demo phase, as a separate fine-tuning run would have
-            state = jax.vmap(lambda s: s.replace(opt_state=_adam(cfg.lr).init(s.params)))(state)
+            state = jax.vmap(lambda s: bc.init_params(s.params, cfg.lr))(state)
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
         rates = evaluate_all(_bc_policy(net), res.state.params)

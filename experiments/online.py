@@ -31,7 +31,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from experiments.imitation import (
     DataAndPrimitivesConfig,
@@ -167,26 +166,15 @@ def _online_cfg(cfg: OnlineExpConfig):
 
 def bc_actor_params(cfg: OnlineExpConfig, sac_cfg, seeds, dataset):
     """Per-seed (stacked) actor parameters fit by max-likelihood BC on the dataset's actions."""
+    from opal_jax.agents import bc
     from opal_jax.train.loop import TrainConfig, train
 
     actor = sac_cfg.actor()
-    opt = optax.adam(cfg.lr)
     x, y = jnp.asarray(dataset.observations), jnp.asarray(np.clip(dataset.actions, -0.999, 0.999))
-
-    def init_fn(key):
-        p = actor.init(key, jnp.zeros((1, sac_cfg.obs_dim)))
-        return {"params": p, "opt": opt.init(p)}
-
-    def step_fn(state, data, key):
-        idx = jax.random.randint(key, (cfg.batch_size,), 0, data[0].shape[0])
-        loss = lambda p: -jnp.mean(actor.apply(p, data[0][idx]).log_prob(data[1][idx]))
-        nll, g = jax.value_and_grad(loss)(state["params"])
-        upd, o = opt.update(g, state["opt"], state["params"])
-        return {"params": optax.apply_updates(state["params"], upd), "opt": o}, {"nll": nll}
-
-    res = train(init_fn, step_fn, (x, y), TrainConfig(cfg.bc_steps, max(1, min(500, cfg.bc_steps)),
-                                                      progress=cfg.progress, desc="sac_bc: BC"), seeds)
-    return res.state["params"]
+    res = train(lambda key: bc.init_net(key, actor, sac_cfg.obs_dim, cfg.lr), bc.make_net_step_fn(actor, cfg.batch_size),
+                (x, y), TrainConfig(cfg.bc_steps, max(1, min(500, cfg.bc_steps)), progress=cfg.progress,
+                                    desc="sac_bc: BC"), seeds)
+    return res.state.params
 
 
 @functools.lru_cache(maxsize=8)

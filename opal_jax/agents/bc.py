@@ -3,6 +3,8 @@
 * `init` / `update` / `make_step_fn`: max-likelihood pi(a | s) on `Transitions` (a Gaussian or
   tanh-Gaussian `GaussianActor`). With `action = z` (the `D_hi` latents) the same learner fits a
   task policy pi(z | s) by BC (BC+OPAL).
+* `init_net` / `net_update` / `make_net_step_fn`: the same loss for any `net(obs) -> distribution`
+  (imitation's task policy over z and BC baselines, SAC+BC's actor) on `(x, y)` arrays.
 * `init_latent` / `latent_update` / `make_latent_step_fn`: fine-tune OPAL's primitive policy
   pi_theta(a | s, z) on `D_lo` with the paper's loss  -sum_t mask_t log pi_theta(a_t | s_t, z)
   (eq. 3), starting from the pretrained decoder parameters. Only the decoder is trained.
@@ -66,10 +68,20 @@ def _with_lr(opt_state, lr):
     return opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": jnp.asarray(lr, jnp.float32)})
 
 
+def init_params(params: Any, lr: float = 3e-4) -> BCState:
+    """BC state that starts from `params` with a fresh Adam (e.g. after pre-training elsewhere)."""
+    return BCState(params, _with_lr(_adam().init(params), lr), BCHparams(lr=lr), jnp.zeros((), jnp.int32))
+
+
 def init(key: jax.Array, cfg: BCConfig, hparams: BCHparams | None = None) -> BCState:
     hparams = BCHparams() if hparams is None else hparams
     params = policy_net(cfg).init(key, jnp.zeros((1, cfg.obs_dim)))
     return BCState(params, _with_lr(_adam().init(params), hparams.lr), hparams, jnp.zeros((), jnp.int32))
+
+
+def init_net(key: jax.Array, net: Any, in_dim: int, lr: float = 3e-4) -> BCState:
+    """BC state of any flax module `net(obs) -> distribution` with inputs of size `in_dim`."""
+    return init_params(net.init(key, jnp.zeros((1, in_dim))), lr)
 
 
 def _apply(state, grads, loss_metrics):
@@ -79,17 +91,32 @@ def _apply(state, grads, loss_metrics):
     return state.replace(params=params, opt_state=opt_state, step=state.step + 1), loss_metrics
 
 
-def update(state: BCState, batch: Transitions, cfg: BCConfig) -> tuple[BCState, dict]:
-    net = policy_net(cfg)
+def net_update(state: BCState, net: Any, x: jnp.ndarray, y: jnp.ndarray) -> tuple[BCState, dict]:
+    """One Adam step on -mean log net(x).prob(y); metrics: nll and the mode's squared error."""
 
     def loss_fn(params):
-        dist = net.apply(params, batch.observations)
-        nll = -jnp.mean(dist.log_prob(batch.actions))
-        mse = jnp.mean(jnp.square(dist.mode() - batch.actions))
+        dist = net.apply(params, x)
+        nll = -jnp.mean(dist.log_prob(y))
+        mse = jnp.mean(jnp.square(dist.mode() - y))
         return nll, {"nll": nll, "mse": mse}
 
     (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     return _apply(state, grads, metrics)
+
+
+def update(state: BCState, batch: Transitions, cfg: BCConfig) -> tuple[BCState, dict]:
+    return net_update(state, policy_net(cfg), batch.observations, batch.actions)
+
+
+def make_net_step_fn(net: Any, batch_size: int) -> Callable:
+    """`step_fn(state, (x, y), key)` for `train/loop.train`: `net_update` on a uniform batch."""
+
+    def step_fn(state, data, key):
+        x, y = data
+        idx = jax.random.randint(key, (batch_size,), 0, x.shape[0])
+        return net_update(state, net, x[idx], y[idx])
+
+    return step_fn
 
 
 def make_step_fn(cfg: BCConfig) -> Callable:
@@ -117,8 +144,7 @@ def policy_fn(cfg: BCConfig, deterministic: bool = True) -> Callable:
 
 def init_latent(decoder_params: Any, lr: float = 3e-4) -> BCState:
     """Start from the pretrained primitive policy's parameters (the paper's primitive lr 3e-4)."""
-    hp = BCHparams(lr=lr)
-    return BCState(decoder_params, _with_lr(_adam().init(decoder_params), lr), hp, jnp.zeros((), jnp.int32))
+    return init_params(decoder_params, lr)
 
 
 def latent_update(state: BCState, batch, log_prob_fn: Callable) -> tuple[BCState, dict]:
