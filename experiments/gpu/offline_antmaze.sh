@@ -7,9 +7,11 @@
 # checkpoints under runs/gpu/<env> (OPAL pretraining and fine-tuning are not redone).
 # Do not start the methods side by side: with five processes sharing one H100 an evaluation took
 # 209 s instead of 9 s (2026-12-13, docs/BENCHMARKS.md).
-# PRETRAIN=SECONDS:UPDATES first pretrains OPAL for the 4 seeds in its own time-limited run
-# (runs/gpu/<env>/opal, paper-size nets, batch 256; skipped once its summary.json exists) and
-# hands it to cql_opal with --primitives, so pretraining is not capped by the preset's 20k updates.
+# PRETRAIN=SECONDS:UPDATES first pretrains OPAL in its own time-limited run (runs/gpu/<env>/opal,
+# paper-size nets, batch 256; skipped once its summary.json exists) and hands it to cql_opal with
+# --primitives, so pretraining is not capped by the preset's 20k updates. PRETRAIN_SEEDS (default
+# 0,1,2,3: one set of primitives per seed) = 0 trains one set, shared by the 4 CQL seeds: the
+# vmapped seeds cost about their number in update rate, so one set gets ~4x the updates.
 # Results, logs and the training CSVs come back as tarballs in $OUT (seed 0's primitives too,
 # ~10 MB). Run from the repo root on the device machine (the `run` tool, carry=[".whl"]).
 set -u
@@ -25,12 +27,13 @@ DATA=data/$ENV.hdf5
 echo "data ready after $(( $(date +%s) - T0 )) s"
 OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
 if [ -n "${PRETRAIN:-}" ]; then
-  [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds 0,1,2,3 --paper \
+  PSEEDS=${PRETRAIN_SEEDS:-0,1,2,3}
+  [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds "$PSEEDS" --paper \
     --batch-size 256 --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
     --eval-every 10000 --checkpoint-every 5000 --no-plots --no-progress --run-dir "$OPAL_DIR" \
     > "runs/gpu/logs/${ENV}_pretrain.log" 2>&1
   tail -5 "runs/gpu/logs/${ENV}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4
-  PRIM_ARGS="--primitives $OPAL_DIR"
+  PRIM_ARGS="--primitives $OPAL_DIR"; [ "$PSEEDS" = 0 ] && PRIM_ARGS="--primitives $OPAL_DIR/primitives/seed_0"
   tar czf "$OUT/primitives_seed0.tgz" "$OPAL_DIR/primitives/seed_0" "$OPAL_DIR"/*.csv "$OPAL_DIR"/*.json
 fi
 echo "primitives ready after $(( $(date +%s) - T0 )) s"
