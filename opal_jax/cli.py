@@ -13,6 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data generate": ("opal_jax.envs.datagen", "collect a D4RL-style diverse dataset in MJX"),
     "expert": ("opal_jax.envs.expert", "train the ant goal-reaching controller (GPU)"),
     "pretrain": ("opal_jax.train.pretrain", "learn OPAL primitives (encoder, primitive policy, prior)"),
+    "primitives check": ("opal_jax.envs.fidelity", "closed-loop fidelity of saved primitives on held-out windows"),
     "offline": ("experiments.offline", "offline RL: cql_opal | cql | iql | bc | cql_opal_c1"),
     "table": ("experiments.table", "collect results/*/*.json into the paper's table"),
     "imitation": ("experiments.imitation", "few-shot imitation: BC+OPAL vs BC"),

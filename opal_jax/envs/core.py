@@ -358,6 +358,11 @@ class MazeEnv(MjxEnv):
     def reset_to(self, key: jax.Array, start_xy: jax.Array, goal_xy: jax.Array) -> EnvState:
         """Reset with the robot near `start_xy` and the reward's goal at `goal_xy`."""
         qpos, qvel = self.init_qpos_qvel(key, jnp.asarray(start_xy, jnp.float32))
+        return self.restore(qpos, qvel, goal_xy)
+
+    def restore(self, qpos: jax.Array, qvel: jax.Array, goal_xy: jax.Array) -> EnvState:
+        """The state with this physics state (e.g. a dataset's `infos/qpos`, `infos/qvel` row) and
+        the reward's goal at `goal_xy`: replaying or re-simulating recorded behaviour."""
         data = self.pipeline_init(qpos, qvel)
         goal = jnp.asarray(goal_xy, jnp.float32)
         dist = jnp.linalg.norm(self.get_xy(data) - goal)

@@ -1,0 +1,148 @@
+"""Closed-loop fidelity of primitives: do they reproduce held-out behaviour in the environment?
+
+The pretraining loss (action NLL + beta KL) is open-loop: the primitive policy is scored on the
+recorded states. What the downstream task and imitation policies rely on is closed-loop: from a
+state, a latent z played for c steps should take the robot where the recorded window went. For
+each held-out window (s_0 .. s_{c-1}, a_0 .. a_{c-1}, s_c) of a dataset that recorded the physics
+state (`infos/qpos`, `infos/qvel`, as D4RL's and ours do), the environment is restored to s_0's
+physics state and the primitive policy acts for c steps (its mode), with
+
+* `posterior`: z = the encoder's posterior mean of the window (what relabelling gives D_hi),
+* `prior`: z = the prior mean rho(z | s_0) (what the latent adds over the start state).
+
+Per window it reports the xy endpoint error ||xy_c - recorded xy_c|| of each, and the recorded
+displacement ||recorded xy_c - xy_0|| (the error of a primitive that stays put). Also the open-loop
+action error of the posterior latent along the recorded states (RMSE per action dimension).
+
+`python -m opal_jax primitives check --primitives DIR --dataset FILE --env NAME` prints the
+summary (medians and means) and writes it as JSON with `--out`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from opal_jax import primitives as P
+from opal_jax.data.windows import all_windows, window_starts
+from opal_jax.errors import ConfigError, DatasetError
+
+
+def closed_loop_xy(prim: P.Primitives, env, qpos0, qvel0, z, steps: int | None = None) -> jax.Array:
+    """(N, steps + 1, 2) xy paths: env restored to each (qpos0[i], qvel0[i]), the primitive policy's
+    mode with latent z[i] held for `steps` (default c) env steps. `env` is a `core.MazeEnv`."""
+    steps = prim.c if steps is None else int(steps)
+    return _closed_loop_xy(prim, jnp.asarray(qpos0), jnp.asarray(qvel0), jnp.asarray(z), env=env, steps=steps)
+
+
+@functools.partial(jax.jit, static_argnames=("env", "steps"))
+def _closed_loop_xy(prim, qpos0, qvel0, z, *, env, steps: int):
+    def one(qp, qv, zk):
+        s0 = env.restore(qp, qv, jnp.zeros(2, jnp.float32))
+
+        def body(s, _):
+            s = env.step(s, P.decode(prim, s.obs, zk))
+            return s, env.get_xy(s.data)
+
+        _, xy = jax.lax.scan(body, s0, None, length=steps)
+        return jnp.concatenate([env.get_xy(s0.data)[None], xy], 0)
+
+    return jax.vmap(one)(qpos0, qvel0, z)
+
+
+def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 1)) -> dict[str, np.ndarray]:
+    """Per-window figures (see the module docstring) for a numpy `WindowBatch` of full windows
+    (no padding) and the physics state at each window's first row."""
+    obs, act = jnp.asarray(windows.observations), jnp.asarray(windows.actions)
+    if obs.shape[1] != prim.c:
+        raise ConfigError(f"windows have length {obs.shape[1]}, the primitives c={prim.c}")
+    z_post = jax.jit(P.encode)(prim, obs, act)
+    z_prior = jax.jit(lambda p, s: P.prior(p, s)[0])(prim, obs[:, 0])
+    target = np.asarray(windows.next_observation)[:, list(xy_dims)]
+    start = np.asarray(windows.observations)[:, 0][:, list(xy_dims)]
+    n = obs.shape[0]  # both latents in one compiled rollout
+    xy = np.asarray(closed_loop_xy(prim, env, np.concatenate([qpos0, qpos0]), np.concatenate([qvel0, qvel0]),
+                                   jnp.concatenate([z_post, z_prior])))
+    xy_post, xy_prior = xy[:n], xy[n:]
+    a_hat = jax.jit(jax.vmap(lambda o, zk: jax.vmap(lambda oo: P.decode(prim, oo, zk))(o)))(obs, z_post)
+    a_rec = jnp.clip(act, env.action_low, env.action_high)
+    return {
+        "posterior_error": np.linalg.norm(xy_post[:, -1] - target, axis=-1),
+        "prior_error": np.linalg.norm(xy_prior[:, -1] - target, axis=-1),
+        "displacement": np.linalg.norm(target - start, axis=-1),
+        "restore_error": np.linalg.norm(xy_post[:, 0] - start, axis=-1),
+        "action_rmse": np.sqrt(np.mean(np.square(np.asarray(a_hat - a_rec)), axis=(1, 2))),
+    }
+
+
+def held_out_windows(dataset, c: int, num_windows: int, val_fraction: float = 0.1, split_seed: int = 0):
+    """(WindowBatch, qpos0, qvel0) of up to `num_windows` evenly spaced full windows of the
+    episodes pretraining held out (the same split: `val_fraction`, `split_seed`)."""
+    for key in ("qpos", "qvel"):
+        if key not in dataset.infos:
+            raise DatasetError(f"closed-loop fidelity needs the physics state (infos/{key}); the dataset has "
+                               f"infos {sorted(dataset.infos)}", source=dataset.source, field=f"infos/{key}")
+    if val_fraction > 0:
+        dataset = dataset.split_episodes(val_fraction, seed=split_seed)[1]
+    starts = window_starts(dataset, c)
+    if starts.size == 0:
+        raise DatasetError(f"no full window of length {c} in the held-out episodes", source=dataset.source)
+    if num_windows < starts.size:
+        starts = starts[np.linspace(0, starts.size - 1, num_windows).round().astype(np.int64)]
+    return (all_windows(dataset, c, starts=starts), dataset.infos["qpos"][starts], dataset.infos["qvel"][starts])
+
+
+def summarize(per_window: dict[str, np.ndarray]) -> dict[str, float]:
+    out: dict[str, float] = {"num_windows": int(per_window["displacement"].size)}
+    for k, v in per_window.items():
+        out[f"{k}_median"] = float(np.median(v))
+        out[f"{k}_mean"] = float(np.mean(v))
+    d = per_window["displacement"]
+    out["posterior_beats_prior"] = float(np.mean(per_window["posterior_error"] < per_window["prior_error"]))
+    out["posterior_beats_standing_still"] = float(np.mean(per_window["posterior_error"] < d))
+    return out
+
+
+def check(prim: P.Primitives, dataset, env, num_windows: int = 1024, val_fraction: float = 0.1,
+          split_seed: int = 0, xy_dims=(0, 1)) -> dict[str, float]:
+    windows, qpos0, qvel0 = held_out_windows(dataset, prim.c, num_windows, val_fraction, split_seed)
+    return summarize(window_fidelity(prim, env, windows, qpos0, qvel0, xy_dims))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m opal_jax primitives check", description=__doc__.split("\n")[0])
+    parser.add_argument("--primitives", required=True, help="saved Primitives directory")
+    parser.add_argument("--dataset", required=True, help="dataset with infos/qpos and infos/qvel")
+    parser.add_argument("--env", required=True, help="environment name, e.g. antmaze-medium")
+    parser.add_argument("--num-windows", type=int, default=1024)
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="pretraining's held-out fraction")
+    parser.add_argument("--split-seed", type=int, default=0, help="pretraining's split seed")
+    parser.add_argument("--out", default=None, help="write the summary here as JSON")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.num_windows < 1:
+        raise ConfigError(f"--num-windows {args.num_windows} must be >= 1")
+    from opal_jax.data.loaders import load_dataset
+    from opal_jax.envs.registry import make_env
+
+    prim = P.Primitives.load(args.primitives)
+    env = make_env(args.env, terminate_on_success=False)
+    summary = check(prim, load_dataset(args.dataset), env, args.num_windows, args.val_fraction, args.split_seed)
+    summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env)
+    text = json.dumps(summary, indent=1)
+    print(text)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

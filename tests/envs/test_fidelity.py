@@ -1,0 +1,107 @@
+"""Closed-loop fidelity of primitives (envs/fidelity.py) on PointMaze umaze, with known answers:
+windows recorded by playing the prior-mean latent are reproduced exactly by that latent."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from opal_jax import primitives as P
+from opal_jax.agents.opal import OPALConfig, init_params
+from opal_jax.data import Dataset
+from opal_jax.data.windows import WindowBatch
+from opal_jax.envs import fidelity
+from opal_jax.envs.registry import make_env
+from opal_jax.errors import DatasetError
+
+C = 5
+
+
+@pytest.fixture(scope="module")
+def setup():
+    env = make_env("pointmaze-umaze", terminate_on_success=False)
+    cfg = OPALConfig(obs_dim=4, act_dim=2, c=C, latent_dim=2, hidden=16, gru_layers=1)
+    prim = P.Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), 4))
+    qpos = np.asarray(states.data.qpos, np.float32)
+    qvel = np.asarray(states.data.qvel, np.float32) + np.float32(0.3)
+    fns = (jax.jit(env.restore), jax.jit(env.step), jax.jit(lambda o, zk: P.decode(prim, o, zk)))
+    return env, prim, qpos, qvel, fns
+
+
+def record(fns, qpos, qvel, z):
+    """Plain Python: play z from each restored state for c steps -> a WindowBatch and xy paths."""
+    restore, step, decode = fns
+    obs, act, nxt, paths = [], [], [], []
+    for qp, qv, zk in zip(qpos, qvel, z, strict=True):
+        s = restore(jnp.asarray(qp), jnp.asarray(qv), jnp.zeros(2))
+        o_seq, a_seq, xy = [], [], [np.asarray(s.data.qpos[:2])]
+        for _ in range(C):
+            a = decode(s.obs, jnp.asarray(zk))
+            o_seq.append(np.asarray(s.obs))
+            a_seq.append(np.asarray(a))
+            s = step(s, a)
+            xy.append(np.asarray(s.data.qpos[:2]))
+        obs.append(o_seq), act.append(a_seq), nxt.append(np.asarray(s.obs)), paths.append(xy)
+    n = len(qpos)
+    wb = WindowBatch(observations=np.asarray(obs, np.float32), actions=np.asarray(act, np.float32),
+                     rewards=np.zeros((n, C), np.float32), terminals=np.zeros((n, C), bool),
+                     mask=np.ones((n, C), np.float32), next_observation=np.asarray(nxt, np.float32))
+    return wb, np.asarray(paths)
+
+
+def test_closed_loop_xy_equals_stepping_by_hand(setup):
+    env, prim, qpos, qvel, fns = setup
+    z = np.asarray(jax.random.normal(jax.random.key(2), (len(qpos), 2)))
+    _, paths = record(fns, qpos, qvel, z)
+    got = np.asarray(fidelity.closed_loop_xy(prim, env, qpos, qvel, z))
+    assert got.shape == (len(qpos), C + 1, 2)
+    np.testing.assert_allclose(got, paths, atol=1e-5)
+    assert np.abs(paths[:, -1] - paths[:, 0]).max() > 1e-3  # the decoder does move the ball
+
+
+def test_window_fidelity_known_answers(setup):
+    env, prim, qpos, qvel, fns = setup
+    obs0 = np.concatenate([qpos, qvel], -1)
+    z_prior = np.asarray(P.prior(prim, jnp.asarray(obs0))[0])
+    wb, paths = record(fns, qpos, qvel, z_prior)
+    per = fidelity.window_fidelity(prim, env, wb, qpos, qvel)
+    # the recorded windows are what the prior-mean latent does: its closed-loop error is zero,
+    # its actions along the recorded states are the recorded ones
+    np.testing.assert_allclose(per["prior_error"], 0.0, atol=1e-5)
+    np.testing.assert_allclose(per["restore_error"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(per["displacement"], np.linalg.norm(paths[:, -1] - paths[:, 0], axis=-1), atol=1e-6)
+    # the posterior latent's error is that of playing the encoder's mean from the same states
+    z_post = P.encode(prim, jnp.asarray(wb.observations), jnp.asarray(wb.actions))
+    xy_post = np.asarray(fidelity.closed_loop_xy(prim, env, qpos, qvel, z_post))[:, -1]
+    np.testing.assert_allclose(per["posterior_error"], np.linalg.norm(xy_post - paths[:, -1], axis=-1), atol=1e-5)
+    # a latent far from the prior mean leads elsewhere: the error is not zero by construction
+    far = np.asarray(fidelity.closed_loop_xy(prim, env, qpos, qvel, z_prior + 25.0))[:, -1]
+    assert np.linalg.norm(far - paths[:, -1], axis=-1).min() > 1e-3
+    s = fidelity.summarize(per)
+    assert s["num_windows"] == len(qpos)
+    assert s["displacement_median"] == pytest.approx(float(np.median(per["displacement"])))
+    assert s["prior_error_median"] == pytest.approx(0.0, abs=1e-5)
+    assert s["posterior_beats_standing_still"] == float(np.mean(per["posterior_error"] < per["displacement"]))
+
+
+def test_held_out_windows_use_pretraining_split_and_need_physics_state():
+    rng = np.random.default_rng(0)
+    n, ep = 120, 20
+    obs = rng.normal(size=(n, 4)).astype(np.float32)
+    timeouts = np.zeros(n, bool)
+    timeouts[ep - 1::ep] = True
+    infos = {"qpos": obs[:, :2].copy(), "qvel": obs[:, 2:].copy()}
+    ds = Dataset.from_arrays(obs, rng.uniform(-1, 1, (n, 2)).astype(np.float32), timeouts=timeouts, infos=infos)
+    val = ds.split_episodes(0.5, seed=3)[1]
+    wb, qp, qv = fidelity.held_out_windows(ds, C, num_windows=10_000, val_fraction=0.5, split_seed=3)
+    assert wb.observations.shape[0] == val.num_episodes * (ep - C + 1)  # every full window, none crossing
+    np.testing.assert_array_equal(qp, wb.observations[:, 0, :2])
+    np.testing.assert_array_equal(qv, wb.observations[:, 0, 2:])
+    wb4, _, _ = fidelity.held_out_windows(ds, C, num_windows=4, val_fraction=0.5, split_seed=3)
+    assert wb4.observations.shape[0] == 4
+    no_state = Dataset.from_arrays(obs, rng.uniform(-1, 1, (n, 2)).astype(np.float32), timeouts=timeouts)
+    with pytest.raises(DatasetError, match="infos/qpos"):
+        fidelity.held_out_windows(no_state, C, 8)
