@@ -26,6 +26,7 @@ import dataclasses
 import functools
 import json
 import os
+import re
 import shlex
 import time
 from typing import Any
@@ -89,10 +90,11 @@ def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, hor
     return evaluate
 
 
-def result_tag(method: str) -> str:
+def result_tag(method: str, suffix: str = "") -> str:
     """Results file name of an imitation method: 'il_' keeps them apart from offline RL's
-    files in the same results/<env>/ folder (imitation's `bc` is not offline RL's `bc`)."""
-    return f"il_{method}"
+    files in the same results/<env>/ folder (imitation's `bc` is not offline RL's `bc`);
+    `suffix` (--tag-suffix) keeps runs of one method with other settings apart."""
+    return f"il_{method}{suffix}"
 
 
 def write_results(out_dir: str, env: str, method: str, payload: dict) -> str:
@@ -394,11 +396,15 @@ class ImitationConfig(DataAndPrimitivesConfig):
     eval_horizon: int | None = None
     """Evaluation episode length; None: the env's (700 umaze, 1000 medium/large)."""
     out: str = "results"
-    """Results root: <out>/<env>/<method>.json."""
+    """Results root: <out>/<env>/il_<method><tag_suffix>.json."""
+    tag_suffix: str = ""
+    """Appended to the results' tag and file name (e.g. '_cpu_prim': other primitives)."""
     progress: bool = True
     """Progress bars."""
 
     def __post_init__(self):
+        if not re.fullmatch(r"[A-Za-z0-9_.-]*", self.tag_suffix):
+            raise ConfigError(f"--tag-suffix {self.tag_suffix!r}: use letters, digits, '_', '.', '-' only")
         bad = set(self.methods.split(",")) - {"bc_opal", "bc_pretrained", "bc"}
         if bad:
             raise ConfigError(f"unknown methods {sorted(bad)}; choose from bc_opal, bc_pretrained, bc")
@@ -479,7 +485,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         hp = hierarchical_policy(task_fn, decode_fn, c)
         rates = evaluate_all(hp, HierarchicalParams(res.state.task.params, res.state.decoder),
                              init_carry=hp.init(prim.latent_dim))
-        written["bc_opal"] = write_results(cfg.out, env_id, result_tag("bc_opal"), {
+        written["bc_opal"] = write_results(cfg.out, env_id, result_tag("bc_opal", cfg.tag_suffix), {
             **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
             "wall_clock_s": time.time() - t0})
@@ -501,7 +507,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
         rates = evaluate_all(_bc_policy(net), res.state.params)
-        written[method] = write_results(cfg.out, env_id, result_tag(method), {
+        written[method] = write_results(cfg.out, env_id, result_tag(method, cfg.tag_suffix), {
             **common, "method": method, "final_success": rates,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
         print(f"[imitation] {method} success per seed {rates}")

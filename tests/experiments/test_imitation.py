@@ -61,6 +61,13 @@ def test_bad_config():
         imitation.ImitationConfig(methods="bc,nope")
     with pytest.raises(ConfigError):
         imitation.parse_seeds("0,a")
+    with pytest.raises(ConfigError, match="tag-suffix"):
+        imitation.ImitationConfig(tag_suffix="a/b")
+
+
+def test_tag_suffix_names_the_results():
+    assert imitation.result_tag("bc_opal") == "il_bc_opal"
+    assert imitation.result_tag("bc", "_cpu_prim") == "il_bc_cpu_prim"
 
 
 @pytest.mark.slow
@@ -89,10 +96,10 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
-            "--no-progress"]
+            "--tag-suffix", "_tiny", "--no-progress"]
     assert imitation.main(argv) == 0
     for method in ("bc_opal", "bc_pretrained"):
-        res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}.json").read_text())
-        assert res["method"] == method and res["seeds"] == [0, 1]
+        res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}_tiny.json").read_text())
+        assert res["method"] == method and res["seeds"] == [0, 1] and res["tag"] == f"il_{method}_tiny"
         assert len(res["final_success"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success"])
     assert (tmp_path / "prim" / "config.json").exists()
