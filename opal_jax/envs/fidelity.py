@@ -10,9 +10,11 @@ physics state and the primitive policy acts for c steps (its mode), with
 * `posterior`: z = the encoder's posterior mean of the window (what relabelling gives D_hi),
 * `prior`: z = the prior mean rho(z | s_0) (what the latent adds over the start state).
 
-Per window it reports the xy endpoint error ||xy_c - recorded xy_c|| of each, and the recorded
-displacement ||recorded xy_c - xy_0|| (the error of a primitive that stays put). Also the open-loop
-action error of the posterior latent along the recorded states (RMSE per action dimension).
+Per window it reports the xy endpoint error ||xy_c - recorded xy_c|| of each, the same for the
+recorded actions replayed open-loop (`replay`: the noise floor, ~0 when the simulation reproduces
+the recording), and the recorded displacement ||recorded xy_c - xy_0|| (the error of a primitive
+that stays put). Also the open-loop action error of the posterior latent along the recorded
+states (RMSE per action dimension).
 
 `python -m opal_jax primitives check --primitives DIR --dataset FILE --env NAME` prints the
 summary (medians and means) and writes it as JSON with `--out`.
@@ -57,6 +59,24 @@ def _closed_loop_xy(prim, qpos0, qvel0, z, *, env, steps: int):
     return jax.vmap(one)(qpos0, qvel0, z)
 
 
+@functools.partial(jax.jit, static_argnames=("env",))
+def replay_xy(qpos0, qvel0, actions, *, env) -> jax.Array:
+    """(N, T + 1, 2) xy paths of the recorded actions (N, T, da) replayed open-loop from the
+    restored states: the noise floor of the comparison (0 when the simulation is deterministic and
+    the same as the recording's)."""
+    def one(qp, qv, acts):
+        s0 = env.restore(qp, qv, jnp.zeros(2, jnp.float32))
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, env.get_xy(s.data)
+
+        _, xy = jax.lax.scan(body, s0, acts)
+        return jnp.concatenate([env.get_xy(s0.data)[None], xy], 0)
+
+    return jax.vmap(one)(qpos0, qvel0, actions)
+
+
 def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 1)) -> dict[str, np.ndarray]:
     """Per-window figures (see the module docstring) for a numpy `WindowBatch` of full windows
     (no padding) and the physics state at each window's first row."""
@@ -71,11 +91,13 @@ def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 
     xy = np.asarray(closed_loop_xy(prim, env, np.concatenate([qpos0, qpos0]), np.concatenate([qvel0, qvel0]),
                                    jnp.concatenate([z_post, z_prior])))
     xy_post, xy_prior = xy[:n], xy[n:]
+    xy_replay = np.asarray(replay_xy(jnp.asarray(qpos0), jnp.asarray(qvel0), act, env=env))
     a_hat = jax.jit(jax.vmap(lambda o, zk: jax.vmap(lambda oo: P.decode(prim, oo, zk))(o)))(obs, z_post)
     a_rec = jnp.clip(act, env.action_low, env.action_high)
     return {
         "posterior_error": np.linalg.norm(xy_post[:, -1] - target, axis=-1),
         "prior_error": np.linalg.norm(xy_prior[:, -1] - target, axis=-1),
+        "replay_error": np.linalg.norm(xy_replay[:, -1] - target, axis=-1),
         "displacement": np.linalg.norm(target - start, axis=-1),
         "restore_error": np.linalg.norm(xy_post[:, 0] - start, axis=-1),
         "action_rmse": np.sqrt(np.mean(np.square(np.asarray(a_hat - a_rec)), axis=(1, 2))),

@@ -72,6 +72,7 @@ def test_window_fidelity_known_answers(setup):
     # its actions along the recorded states are the recorded ones
     np.testing.assert_allclose(per["prior_error"], 0.0, atol=1e-5)
     np.testing.assert_allclose(per["restore_error"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(per["replay_error"], 0.0, atol=1e-5)  # the simulation is deterministic
     np.testing.assert_allclose(per["displacement"], np.linalg.norm(paths[:, -1] - paths[:, 0], axis=-1), atol=1e-6)
     # the posterior latent's error is that of playing the encoder's mean from the same states
     z_post = P.encode(prim, jnp.asarray(wb.observations), jnp.asarray(wb.actions))
