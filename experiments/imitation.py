@@ -472,7 +472,10 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         c = prim.c
         win = demo_windows(demo_ds, c)
         key = None if cfg.label == "mean" else jax.random.PRNGKey(cfg.demo_seed + 1)
-        z = jax.jit(lambda o, a: P.encode(prim, o, a, key=key))(jnp.asarray(win.observations), jnp.asarray(win.actions))
+        # prim is an argument, not a closed-over constant: XLA would constant-fold the encoder's
+        # weights over the demo windows at compile time (slow; it warns)
+        z = jax.jit(lambda p, o, a: P.encode(p, o, a, key=key))(prim, jnp.asarray(win.observations),
+                                                                 jnp.asarray(win.actions))
         data = {"x": jnp.asarray(win.observations[:, 0]), "y": z, "win_obs": jnp.asarray(win.observations),
                 "win_act": jnp.asarray(win.actions)}
         net, init_fn, step_fn = make_bc_opal(prim, cfg.policy_hidden, cfg.lr, cfg.decoder_lr, cfg.batch_size,

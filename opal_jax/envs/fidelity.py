@@ -92,7 +92,8 @@ def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 
                                    jnp.concatenate([z_post, z_prior])))
     xy_post, xy_prior = xy[:n], xy[n:]
     xy_replay = np.asarray(replay_xy(jnp.asarray(qpos0), jnp.asarray(qvel0), act, env=env))
-    a_hat = jax.jit(jax.vmap(lambda o, zk: jax.vmap(lambda oo: P.decode(prim, oo, zk))(o)))(obs, z_post)
+    a_hat = jax.jit(lambda p, o, zs: jax.vmap(lambda ow, zk: jax.vmap(lambda oo: P.decode(p, oo, zk))(ow))(o, zs))(
+        prim, obs, z_post)
     a_rec = jnp.clip(act, env.action_low, env.action_high)
     return {
         "posterior_error": np.linalg.norm(xy_post[:, -1] - target, axis=-1),
