@@ -87,10 +87,8 @@ def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 
     z_prior = jax.jit(lambda p, s: P.prior(p, s)[0])(prim, obs[:, 0])
     target = np.asarray(windows.next_observation)[:, list(xy_dims)]
     start = np.asarray(windows.observations)[:, 0][:, list(xy_dims)]
-    n = obs.shape[0]  # both latents in one compiled rollout
-    xy = np.asarray(closed_loop_xy(prim, env, np.concatenate([qpos0, qpos0]), np.concatenate([qvel0, qvel0]),
-                                   jnp.concatenate([z_post, z_prior])))
-    xy_post, xy_prior = xy[:n], xy[n:]
+    xy_post = np.asarray(closed_loop_xy(prim, env, qpos0, qvel0, z_post))  # one compile serves both
+    xy_prior = np.asarray(closed_loop_xy(prim, env, qpos0, qvel0, z_prior))
     xy_replay = np.asarray(replay_xy(jnp.asarray(qpos0), jnp.asarray(qvel0), act, env=env))
     a_hat = jax.jit(lambda p, o, zs: jax.vmap(lambda ow, zk: jax.vmap(lambda oo: P.decode(p, oo, zk))(ow))(o, zs))(
         prim, obs, z_post)
