@@ -35,46 +35,40 @@ import numpy as np
 from opal_jax import primitives as P
 from opal_jax.data.windows import all_windows, window_starts
 from opal_jax.errors import ConfigError, DatasetError
+from opal_jax.train.pretrain import PretrainConfig
 
 
 def closed_loop_xy(prim: P.Primitives, env, qpos0, qvel0, z, steps: int | None = None) -> jax.Array:
     """(N, steps + 1, 2) xy paths: env restored to each (qpos0[i], qvel0[i]), the primitive policy's
     mode with latent z[i] held for `steps` (default c) env steps. `env` is a `core.MazeEnv`."""
     steps = prim.c if steps is None else int(steps)
-    return _closed_loop_xy(prim, jnp.asarray(qpos0), jnp.asarray(qvel0), jnp.asarray(z), env=env, steps=steps)
+    z = jnp.asarray(z)
+    zs = jnp.broadcast_to(z[:, None], (z.shape[0], steps, z.shape[-1]))
+    return _rollout_xy(prim, jnp.asarray(qpos0), jnp.asarray(qvel0), zs, env=env, latent=True)
 
 
-@functools.partial(jax.jit, static_argnames=("env", "steps"))
-def _closed_loop_xy(prim, qpos0, qvel0, z, *, env, steps: int):
-    def one(qp, qv, zk):
-        s0 = env.restore(qp, qv, jnp.zeros(2, jnp.float32))
-
-        def body(s, _):
-            s = env.step(s, P.decode(prim, s.obs, zk))
-            return s, env.get_xy(s.data)
-
-        _, xy = jax.lax.scan(body, s0, None, length=steps)
-        return jnp.concatenate([env.get_xy(s0.data)[None], xy], 0)
-
-    return jax.vmap(one)(qpos0, qvel0, z)
-
-
-@functools.partial(jax.jit, static_argnames=("env",))
 def replay_xy(qpos0, qvel0, actions, *, env) -> jax.Array:
     """(N, T + 1, 2) xy paths of the recorded actions (N, T, da) replayed open-loop from the
     restored states: the noise floor of the comparison (0 when the simulation is deterministic and
     the same as the recording's)."""
-    def one(qp, qv, acts):
+    return _rollout_xy(None, jnp.asarray(qpos0), jnp.asarray(qvel0), jnp.asarray(actions), env=env, latent=False)
+
+
+@functools.partial(jax.jit, static_argnames=("env", "latent"))
+def _rollout_xy(prim, qpos0, qvel0, xs, *, env, latent: bool):
+    """xy paths from restored states, step t driven by xs[:, t]: a latent decoded by `prim`'s
+    primitive policy (`latent`) or an action."""
+    def one(qp, qv, x_seq):
         s0 = env.restore(qp, qv, jnp.zeros(2, jnp.float32))
 
-        def body(s, a):
-            s = env.step(s, a)
+        def body(s, x):
+            s = env.step(s, P.decode(prim, s.obs, x) if latent else x)
             return s, env.get_xy(s.data)
 
-        _, xy = jax.lax.scan(body, s0, acts)
+        _, xy = jax.lax.scan(body, s0, x_seq)
         return jnp.concatenate([env.get_xy(s0.data)[None], xy], 0)
 
-    return jax.vmap(one)(qpos0, qvel0, actions)
+    return jax.vmap(one)(qpos0, qvel0, xs)
 
 
 def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 1)) -> dict[str, np.ndarray]:
@@ -89,7 +83,7 @@ def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 
     start = np.asarray(windows.observations)[:, 0][:, list(xy_dims)]
     xy_post = np.asarray(closed_loop_xy(prim, env, qpos0, qvel0, z_post))  # one compile serves both
     xy_prior = np.asarray(closed_loop_xy(prim, env, qpos0, qvel0, z_prior))
-    xy_replay = np.asarray(replay_xy(jnp.asarray(qpos0), jnp.asarray(qvel0), act, env=env))
+    xy_replay = np.asarray(replay_xy(qpos0, qvel0, act, env=env))
     a_hat = jax.jit(lambda p, o, zs: jax.vmap(lambda ow, zk: jax.vmap(lambda oo: P.decode(p, oo, zk))(ow))(o, zs))(
         prim, obs, z_post)
     a_rec = jnp.clip(act, env.action_low, env.action_high)
@@ -103,7 +97,8 @@ def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 
     }
 
 
-def held_out_windows(dataset, c: int, num_windows: int, val_fraction: float = 0.1, split_seed: int = 0):
+def held_out_windows(dataset, c: int, num_windows: int, val_fraction: float = PretrainConfig.val_fraction,
+                     split_seed: int = PretrainConfig.split_seed):
     """(WindowBatch, qpos0, qvel0) of up to `num_windows` evenly spaced full windows of the
     episodes pretraining held out (the same split: `val_fraction`, `split_seed`)."""
     for key in ("qpos", "qvel"):
@@ -131,8 +126,9 @@ def summarize(per_window: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
-def check(prim: P.Primitives, dataset, env, num_windows: int = 1024, val_fraction: float = 0.1,
-          split_seed: int = 0, xy_dims=(0, 1)) -> dict[str, float]:
+def check(prim: P.Primitives, dataset, env, num_windows: int = 1024,
+          val_fraction: float = PretrainConfig.val_fraction, split_seed: int = PretrainConfig.split_seed,
+          xy_dims=(0, 1)) -> dict[str, float]:
     windows, qpos0, qvel0 = held_out_windows(dataset, prim.c, num_windows, val_fraction, split_seed)
     return summarize(window_fidelity(prim, env, windows, qpos0, qvel0, xy_dims))
 
@@ -143,8 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", required=True, help="dataset with infos/qpos and infos/qvel")
     parser.add_argument("--env", required=True, help="environment name, e.g. antmaze-medium")
     parser.add_argument("--num-windows", type=int, default=1024)
-    parser.add_argument("--val-fraction", type=float, default=0.1, help="pretraining's held-out fraction")
-    parser.add_argument("--split-seed", type=int, default=0, help="pretraining's split seed")
+    parser.add_argument("--val-fraction", type=float, default=PretrainConfig.val_fraction,
+                        help="pretraining's held-out fraction")
+    parser.add_argument("--split-seed", type=int, default=PretrainConfig.split_seed, help="pretraining's split seed")
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.num_windows < 1:

@@ -68,8 +68,8 @@ def test_window_fidelity_known_answers(setup):
     z_prior = np.asarray(P.prior(prim, jnp.asarray(obs0))[0])
     wb, paths = record(fns, qpos, qvel, z_prior)
     per = fidelity.window_fidelity(prim, env, wb, qpos, qvel)
-    # the recorded windows are what the prior-mean latent does: its closed-loop error is zero,
-    # its actions along the recorded states are the recorded ones
+    # the recorded windows are what the prior-mean latent does: its closed-loop error is zero, and
+    # so are the errors of restoring the start states and of replaying the recorded actions
     np.testing.assert_allclose(per["prior_error"], 0.0, atol=1e-5)
     np.testing.assert_allclose(per["restore_error"], 0.0, atol=1e-6)
     np.testing.assert_allclose(per["replay_error"], 0.0, atol=1e-5)  # the simulation is deterministic
