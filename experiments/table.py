@@ -17,6 +17,8 @@ import sys
 
 import numpy as np
 
+from opal_jax.train.logging import write_text
+
 # column order of the offline table: paper order, then the modern baseline and the ablations
 OFFLINE_COLUMNS = [("bc", "BC"), ("iql", "IQL"), ("cql", "CQL"), ("cql_opal", "CQL+OPAL"),
                    ("cql_opal_c1", "CQL+OPAL (c=1)"), ("cql_opal_z4", "CQL+OPAL (dim z=4)"),
@@ -135,9 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     text = render(args.results_dir, with_details=not args.no_details)
     print(text)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+        write_text(args.out, text + "\n")
     return 0
 
 

@@ -35,6 +35,7 @@ import numpy as np
 from opal_jax import primitives as P
 from opal_jax.data.windows import all_windows, window_starts
 from opal_jax.errors import ConfigError, DatasetError
+from opal_jax.train.logging import write_text
 from opal_jax.train.pretrain import PretrainConfig
 
 
@@ -156,9 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(summary, indent=1)
     print(text)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+        write_text(args.out, text + "\n")
     return 0
 
 

@@ -70,3 +70,10 @@ def _truncate(path: str, after_step: int) -> None:
 def read_csv(path: str) -> list[dict]:
     with open(path, newline="") as f:
         return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
+
+
+def write_text(path: str, text: str) -> None:
+    """Write `text` to `path`, creating its folder (the `--out FILE` of the CLI reports)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
