@@ -13,7 +13,10 @@
 # 0,1,2,3: one set of primitives per seed) = 0 trains one set, shared by the 4 CQL seeds: the
 # vmapped seeds cost about their number in update rate, so one set gets ~4x the updates.
 # Results, logs and the training CSVs come back as tarballs in $OUT (seed 0's primitives too,
-# ~10 MB). PRETRAIN_CKPT: checkpoint interval of that run (25000 updates). Run from the repo root on the device machine (the `run` tool, carry=[".whl"]).
+# ~10 MB). PRETRAIN_INIT=DIR starts that pretraining from saved primitives (carried in: an earlier
+# call's primitives_seed0.tgz, unpacked) instead of random weights. PRETRAIN_CKPT: checkpoint
+# interval of that run (25000 updates). Run from the repo root on the device machine (the `run`
+# tool, carry=[".whl"]).
 set -u
 ENV=${1:-antmaze-medium-diverse}
 PLAN=${2-"cql_opal:240 iql:90 cql:90 cql_opal_c1:60 bc:40"}  # "" = data (+ PRETRAIN) only
@@ -29,7 +32,7 @@ OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
 if [ -n "${PRETRAIN:-}" ]; then
   PSEEDS=${PRETRAIN_SEEDS:-0,1,2,3}
   [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds "$PSEEDS" --paper \
-    --batch-size 256 --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
+    --batch-size 256 ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
     --eval-every 10000 --checkpoint-every ${PRETRAIN_CKPT:-25000} --no-plots --no-progress --run-dir "$OPAL_DIR" \
     > "runs/gpu/logs/${ENV}_pretrain.log" 2>&1
   tail -5 "runs/gpu/logs/${ENV}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4

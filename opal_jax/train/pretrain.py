@@ -76,6 +76,10 @@ class PretrainConfig:
     """Adam learning rate."""
     beta: float = 0.1
     """KL weight."""
+    init_from: str | None = None
+    """Saved Primitives directory (`primitives/seed_<s>` of an earlier run) that every seed starts
+    from instead of random weights, with a fresh Adam state: continues a pretraining whose
+    checkpoints are gone (another machine) from its ~11 MB of weights. Networks must match."""
     paper: bool = False
     """Paper-size networks: hidden=200, gru_layers=4 (overrides those two fields)."""
     plots: bool = True
@@ -141,6 +145,19 @@ def make_eval_fn(cfg: opal.OPALConfig, val_batch):
     return eval_fn
 
 
+def _start_params(init_from: str | None, cfg: opal.OPALConfig):
+    """Weights of the saved primitives at `init_from` (None: random init), checked against `cfg`."""
+    if not init_from:
+        return None
+    prim = Primitives.load(init_from)
+    mine, theirs = dataclasses.asdict(cfg), dataclasses.asdict(prim.config)
+    diff = {k: (theirs[k], mine[k]) for k in mine if k != "batch_size" and theirs.get(k) != mine[k]}
+    if diff:
+        raise ConfigError(f"--init-from {init_from}: its networks differ from this run's "
+                          f"(field: saved vs here) {diff}")
+    return prim.params
+
+
 def _load(dataset):
     if isinstance(dataset, (str, os.PathLike)):
         from opal_jax.data.loaders import load_dataset
@@ -192,8 +209,12 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         hparams = opal.OPALHParams(lr=jnp.full((n,), config.lr, jnp.float32),
                                    beta=jnp.full((n,), config.beta, jnp.float32))
 
+    start_params = _start_params(config.init_from, cfg)
+
     def init_fn(key, hp):
-        return opal.init(key, cfg, hp)
+        state = opal.init(key, cfg, hp)
+        # Adam's moments start at zero whatever the weights, so only the weights are replaced
+        return state if start_params is None else state.replace(params=start_params)
 
     tcfg = TrainConfig(num_steps=config.num_updates, log_every=config.log_every,
                        checkpoint_every=config.checkpoint_every if config.run_dir else 0,

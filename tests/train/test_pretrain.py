@@ -99,3 +99,32 @@ def test_time_limit_saves_primitives_so_far_and_resumes(tmp_path):
     assert json.load(open(os.path.join(run, "summary.json")))["steps_done"] == 30
     steps = [r["step"] for r in read_csv(os.path.join(run, "pretrain.csv")) if r["run"] == 0]
     assert steps == [5, 10, 15, 20, 25, 30]
+
+
+def test_init_from_starts_every_seed_at_the_saved_weights(tmp_path):
+    data = _write_npz(str(tmp_path / "tiny.npz"))
+    first = str(tmp_path / "first")
+    assert pt.main(["--dataset", data, "--num-updates", "10", "--run-dir", first] + TINY) == 0
+    saved = os.path.join(first, "primitives", "seed_0")
+    start = P.Primitives.load(saved)
+    # lr 0: Adam moves nothing, so both seeds end exactly at the weights they started from
+    out = pt.pretrain(data, num_updates=5, lr=0.0, seeds=(3, 4), init_from=saved, c=3, hidden=16, latent_dim=4,
+                      batch_size=32, log_every=5, progress=False, val_fraction=0.0)
+    for prim in out:
+        jax.tree.map(np.testing.assert_array_equal, start.params, prim.params)
+    # from random weights (no init_from) the same run ends elsewhere
+    fresh = pt.pretrain(data, num_updates=5, lr=0.0, seeds=(3,), c=3, hidden=16, latent_dim=4, batch_size=32,
+                        log_every=5, progress=False, val_fraction=0.0)
+    assert any(jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b), start.params, fresh.params)))
+    # training on from them: the held-out NLL continues from the saved run's, not from scratch
+    cont = str(tmp_path / "cont")
+    assert pt.main(["--dataset", data, "--num-updates", "5", "--run-dir", cont, "--init-from", saved] + TINY) == 0
+    nll = lambda run: json.load(open(os.path.join(run, "summary.json")))["runs"][0]["val_nll"]
+    scratch = str(tmp_path / "scratch")
+    assert pt.main(["--dataset", data, "--num-updates", "5", "--run-dir", scratch] + TINY) == 0
+    assert nll(cont) < nll(scratch)
+    assert json.load(open(os.path.join(cont, "opal_config.json")))["pretrain"]["init_from"] == saved
+    # other networks: refused, with the differing field named
+    with pytest.raises(ConfigError, match="hidden"):
+        pt.pretrain(data, num_updates=5, init_from=saved, c=3, hidden=32, latent_dim=4, batch_size=8,
+                    progress=False, val_fraction=0.0)
