@@ -38,6 +38,7 @@ import optax
 from flax import struct
 
 from opal_jax.agents import bc
+from opal_jax.envs.plots import plot_visitation
 from opal_jax.errors import ConfigError
 
 # --------------------------------------------------------------------------- shared helpers
@@ -74,18 +75,28 @@ def device_name() -> str:
 
 
 def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, horizon: int | None = None,
-                        init_carry=None, key_offset: int = 1_000_003):
+                        init_carry=None, key_offset: int = 1_000_003, with_xy: bool = False):
     """-> fn(stacked_params) -> success rate per seed: every seed's episodes in one vmapped jit
-    (envs/eval.py's evaluator; seed s always sees the same episodes, key_offset + s)."""
+    (envs/eval.py's evaluator; seed s always sees the same episodes, key_offset + s).
+    `with_xy`: fn returns (rates, xy (seeds, episodes, T+1, 2), steps (seeds, episodes)), the
+    input of `envs.plots.plot_visitation`."""
     from opal_jax.envs import eval as E
 
-    run = E.make_evaluator(env, policy, num_episodes, horizon=horizon, init_carry=init_carry, num_trajectories=1)
+    run = E.make_evaluator(env, policy, num_episodes, horizon=horizon, init_carry=init_carry,
+                           num_trajectories=num_episodes if with_xy else 1)
     keys = jnp.stack([jax.random.PRNGKey(key_offset + s) for s in seeds])
-    vrun = jax.jit(jax.vmap(lambda p, k: run(p, k)["success"]))
 
-    def evaluate(stacked_params) -> list[float]:
-        success = np.asarray(jax.device_get(vrun(stacked_params, keys))) > 0
-        return [float(x) for x in success.mean(axis=1)]
+    def one(params, key):
+        out = run(params, key)
+        return (out["success"], out["xy"], out["steps"]) if with_xy else out["success"]
+
+    vrun = jax.jit(jax.vmap(one))
+
+    def evaluate(stacked_params):
+        out = jax.device_get(vrun(stacked_params, keys))
+        success = np.asarray(out[0] if with_xy else out) > 0
+        rates = [float(x) for x in success.mean(axis=1)]
+        return (rates, np.asarray(out[1]), np.asarray(out[2])) if with_xy else rates
 
     return evaluate
 
@@ -453,9 +464,13 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                                                    cfg.progress)
         return dataset_cache["ds"]
 
-    def evaluate_all(policy, stacked_params, init_carry=None):
-        return make_seed_evaluator(env, policy, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
-                                   init_carry=init_carry)(stacked_params)
+    def evaluate_all(tag, policy, stacked_params, init_carry=None):
+        """Success rate per seed; the episodes' visitation heatmap goes to <out>/<env>/<tag>_heatmap.png."""
+        rates, xy, steps = make_seed_evaluator(env, policy, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
+                                               init_carry=init_carry, with_xy=True)(stacked_params)
+        title = f"{env_id} {tag}: {100 * np.mean(rates):.1f} +- {100 * np.std(rates):.1f}%"
+        plot_visitation(os.path.join(cfg.out, env_id, f"{tag}_heatmap.png"), spec.maze, xy, steps, title)
+        return rates
 
     def log_every(n):
         return max(1, min(500, n))
@@ -486,7 +501,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         # the policy's primitive params are the (per-seed) fine-tuned decoder; the rest of prim is shared
         decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
         hp = hierarchical_policy(task_fn, decode_fn, c)
-        rates = evaluate_all(hp, HierarchicalParams(res.state.task.params, res.state.decoder),
+        rates = evaluate_all(result_tag("bc_opal", cfg.tag_suffix), hp, HierarchicalParams(res.state.task.params, res.state.decoder),
                              init_carry=hp.init(prim.latent_dim))
         written["bc_opal"] = write_results(cfg.out, env_id, result_tag("bc_opal", cfg.tag_suffix), {
             **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
@@ -509,7 +524,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             state = jax.vmap(lambda s: bc.init_params(s.params, cfg.lr))(state)
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
-        rates = evaluate_all(_bc_policy(net), res.state.params)
+        rates = evaluate_all(result_tag(method, cfg.tag_suffix), _bc_policy(net), res.state.params)
         written[method] = write_results(cfg.out, env_id, result_tag(method, cfg.tag_suffix), {
             **common, "method": method, "final_success": rates,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})

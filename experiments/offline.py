@@ -41,6 +41,7 @@ import numpy as np
 from flax import struct
 
 from experiments.configs.offline import METHODS, preset
+from opal_jax.envs.plots import plot_visitation
 from opal_jax.errors import ConfigError
 from opal_jax.train.sharding import shard_batch
 
@@ -490,35 +491,6 @@ def plot_curves(path: str, steps, success, title: str) -> str:
     return path
 
 
-def plot_heatmap(path: str, maze_name: str, xy, steps, title: str) -> str:
-    """Log state-visitation counts of every evaluation episode (until it ended) of every seed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from opal_jax.envs import maps
-    from opal_jax.envs.plots import draw_walls
-
-    maze = maps.get_maze(maze_name)
-    xy = np.asarray(xy).reshape((-1,) + np.asarray(xy).shape[-2:])  # (S*E, T+1, 2)
-    steps = np.asarray(steps).reshape(-1)
-    keep = np.arange(xy.shape[1])[None, :] <= steps[:, None]
-    pts = xy[keep]
-    xmin, xmax, ymin, ymax = maze.extent
-    bins = (max(int((xmax - xmin) * 4), 8), max(int((ymax - ymin) * 4), 8))
-    hist, xe, ye = np.histogram2d(pts[:, 0], pts[:, 1], bins=bins, range=[[xmin, xmax], [ymin, ymax]])
-    fig, ax = plt.subplots(figsize=(5, 5))
-    ax.imshow(np.log1p(hist.T), origin="lower", extent=(xmin, xmax, ymin, ymax), cmap="magma", zorder=1)
-    draw_walls(ax, maze)
-    ax.plot(*maze.eval_goal_xy, "*", ms=14, color="gold", mec="k", zorder=5)
-    ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 # --------------------------------------------------------------------------- main
 
 def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = None) -> dict:
@@ -618,8 +590,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     os.makedirs(results_dir, exist_ok=True)
     title = f"{spec.dataset_name} {tag}: {100 * np.mean(final_success):.1f} +- {100 * np.std(final_success):.1f}%"
     curve_png = plot_curves(os.path.join(results_dir, f"{tag}_curve.png"), steps_eval, curves["success"], title)
-    heat_png = plot_heatmap(os.path.join(results_dir, f"{tag}_heatmap.png"), spec.maze, final["xy"],
-                            final["steps"], title)
+    heat_png = plot_visitation(os.path.join(results_dir, f"{tag}_heatmap.png"), spec.maze, final["xy"],
+                               final["steps"], title)
     steps_to_success = [float(np.mean(final["steps"][i][final["success"][i] > 0])) if np.any(final["success"][i] > 0)
                         else None for i in range(n)]
     payload = {

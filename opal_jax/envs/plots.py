@@ -3,6 +3,8 @@ heatmap, and evaluation rollouts. matplotlib with the Agg backend, files only.""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from opal_jax.envs import maps
@@ -90,5 +92,34 @@ def plot_rollouts(trajectories, maze, path: str, *, goals=None, success=None, ti
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_visitation(path: str, maze, xy, steps, title: str = "") -> str:
+    """Log state-visitation counts of evaluation episodes (paper Fig. 3): `xy` (..., T+1, 2) of
+    every episode of every seed, `steps` (...) the steps each lasted (later points are frozen
+    copies of the last state and are left out); the evaluation goal as a star."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    maze = _maze(maze)
+    xy = np.asarray(xy).reshape((-1,) + np.asarray(xy).shape[-2:])  # (S*E, T+1, 2)
+    steps = np.asarray(steps).reshape(-1)
+    keep = np.arange(xy.shape[1])[None, :] <= steps[:, None]
+    pts = xy[keep]
+    xmin, xmax, ymin, ymax = maze.extent
+    bins = (max(int((xmax - xmin) * 4), 8), max(int((ymax - ymin) * 4), 8))
+    hist, xe, ye = np.histogram2d(pts[:, 0], pts[:, 1], bins=bins, range=[[xmin, xmax], [ymin, ymax]])
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.imshow(np.log1p(hist.T), origin="lower", extent=(xmin, xmax, ymin, ymax), cmap="magma", zorder=1)
+    draw_walls(ax, maze)
+    ax.plot(*maze.eval_goal_xy, "*", ms=14, color="gold", mec="k", zorder=5)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
     plt.close(fig)
     return path

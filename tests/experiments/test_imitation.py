@@ -15,6 +15,22 @@ from opal_jax.data import Dataset
 from opal_jax.errors import ConfigError
 
 
+def test_seed_evaluator_with_xy_returns_the_same_rates_and_each_episodes_path():
+    env = imitation.cached_env("pointmaze-umaze")
+    # action (+1, 0) for seed 0's params, (0, 0) for seed 1's: only seed 0 moves
+    policy = lambda p, obs, key: jnp.stack([p, 0.0 * p])
+    params = jnp.asarray([1.0, 0.0])
+    rates = imitation.make_seed_evaluator(env, policy, [0, 1], 3, horizon=20)(params)
+    rates_xy, xy, steps = imitation.make_seed_evaluator(env, policy, [0, 1], 3, horizon=20, with_xy=True)(params)
+    assert rates_xy == rates
+    assert xy.shape == (2, 3, 21, 2) and steps.shape == (2, 3)
+    assert np.all(steps == 20)  # nobody reaches the goal, so every episode lasts the horizon
+    start = np.asarray(env.maze.reset_xy)
+    assert np.all(np.linalg.norm(xy[:, :, 0] - start, axis=-1) < 0.5)
+    assert np.all(xy[0, :, -1, 0] > xy[0, :, 0, 0] + 0.1)  # seed 0 pushed +x
+    np.testing.assert_allclose(xy[1, :, -1], xy[1, :, 0], atol=0.05)  # seed 1 stayed
+
+
 def test_demo_windows_cover_every_offset():
     rng = np.random.default_rng(0)
     lengths, c = [13, 10, 25], 10
@@ -102,4 +118,5 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
         res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}_tiny.json").read_text())
         assert res["method"] == method and res["seeds"] == [0, 1] and res["tag"] == f"il_{method}_tiny"
         assert len(res["final_success"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success"])
+        assert (out / "pointmaze-umaze-diverse" / f"il_{method}_tiny_heatmap.png").stat().st_size > 0
     assert (tmp_path / "prim" / "config.json").exists()
