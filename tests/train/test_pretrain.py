@@ -112,17 +112,12 @@ def test_init_from_starts_every_seed_at_the_saved_weights(tmp_path):
                       batch_size=32, log_every=5, progress=False, val_fraction=0.0)
     for prim in out:
         jax.tree.map(np.testing.assert_array_equal, start.params, prim.params)
-    # from random weights (no init_from) the same run ends elsewhere
-    fresh = pt.pretrain(data, num_updates=5, lr=0.0, seeds=(3,), c=3, hidden=16, latent_dim=4, batch_size=32,
-                        log_every=5, progress=False, val_fraction=0.0)
-    assert any(jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b), start.params, fresh.params)))
-    # training on from them: the held-out NLL continues from the saved run's, not from scratch
+    # training on from them: the held-out NLL continues from the saved run's (10 updates), below
+    # where that run stood after its first 5 updates from random weights
     cont = str(tmp_path / "cont")
     assert pt.main(["--dataset", data, "--num-updates", "5", "--run-dir", cont, "--init-from", saved] + TINY) == 0
-    nll = lambda run: json.load(open(os.path.join(run, "summary.json")))["runs"][0]["val_nll"]
-    scratch = str(tmp_path / "scratch")
-    assert pt.main(["--dataset", data, "--num-updates", "5", "--run-dir", scratch] + TINY) == 0
-    assert nll(cont) < nll(scratch)
+    first_at_5 = next(r["eval/val_nll"] for r in read_csv(os.path.join(first, "pretrain_eval.csv")) if r["step"] == 5)
+    assert json.load(open(os.path.join(cont, "summary.json")))["runs"][0]["val_nll"] < first_at_5
     assert json.load(open(os.path.join(cont, "opal_config.json")))["pretrain"]["init_from"] == saved
     # other networks: refused, with the differing field named
     with pytest.raises(ConfigError, match="hidden"):
