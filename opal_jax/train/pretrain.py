@@ -177,7 +177,7 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
     Returns `Primitives` for one seed, a list of them for several (and with `return_result`,
     also the trainer's `TrainResult`).
     """
-    from opal_jax.train.loop import TrainConfig, train, unstack
+    from opal_jax.train.loop import TrainConfig, init_runs, train, unstack
 
     config = config or PretrainConfig()
     if seeds is not None:
@@ -209,12 +209,17 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         hparams = opal.OPALHParams(lr=jnp.full((n,), config.lr, jnp.float32),
                                    beta=jnp.full((n,), config.beta, jnp.float32))
 
-    start_params = _start_params(config.init_from, cfg)
-
     def init_fn(key, hp):
-        state = opal.init(key, cfg, hp)
-        # Adam's moments start at zero whatever the weights, so only the weights are replaced
-        return state if start_params is None else state.replace(params=start_params)
+        return opal.init(key, cfg, hp)
+
+    state = None
+    start_params = _start_params(config.init_from, cfg)
+    if start_params is not None:
+        # Adam's moments start at zero whatever the weights, so only the weights are replaced;
+        # outside the init jit, where they would be compiled in as ~11 MB of constants
+        state = init_runs(init_fn, seeds, hparams)
+        state = state.replace(params=jax.tree.map(lambda x: jnp.broadcast_to(x, (len(seeds),) + x.shape),
+                                                  start_params))
 
     tcfg = TrainConfig(num_steps=config.num_updates, log_every=config.log_every,
                        checkpoint_every=config.checkpoint_every if config.run_dir else 0,
@@ -231,7 +236,7 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
     n_dev = parse_devices(config.devices)
     mesh = None if n_dev == 1 else make_mesh(n_dev, runs=len(seeds))
     result = train(init_fn, opal.make_step_fn(cfg), data, tcfg, seeds, hparams=hparams,
-                   run_dir=config.run_dir, mesh=mesh,
+                   run_dir=config.run_dir, mesh=mesh, state=state,
                    eval_fn=make_eval_fn(cfg, val_batch) if val_batch is not None else None)
 
     prims = [Primitives(params=unstack(result.state, i).params, config=cfg) for i in range(len(seeds))]
