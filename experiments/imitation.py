@@ -501,9 +501,10 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         # the policy's primitive params are the (per-seed) fine-tuned decoder; the rest of prim is shared
         decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
         hp = hierarchical_policy(task_fn, decode_fn, c)
-        rates = evaluate_all(result_tag("bc_opal", cfg.tag_suffix), hp, HierarchicalParams(res.state.task.params, res.state.decoder),
+        tag = result_tag("bc_opal", cfg.tag_suffix)
+        rates = evaluate_all(tag, hp, HierarchicalParams(res.state.task.params, res.state.decoder),
                              init_carry=hp.init(prim.latent_dim))
-        written["bc_opal"] = write_results(cfg.out, env_id, result_tag("bc_opal", cfg.tag_suffix), {
+        written["bc_opal"] = write_results(cfg.out, env_id, tag, {
             **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
             "wall_clock_s": time.time() - t0})
@@ -524,8 +525,9 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             state = jax.vmap(lambda s: bc.init_params(s.params, cfg.lr))(state)
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
-        rates = evaluate_all(result_tag(method, cfg.tag_suffix), _bc_policy(net), res.state.params)
-        written[method] = write_results(cfg.out, env_id, result_tag(method, cfg.tag_suffix), {
+        tag = result_tag(method, cfg.tag_suffix)
+        rates = evaluate_all(tag, _bc_policy(net), res.state.params)
+        written[method] = write_results(cfg.out, env_id, tag, {
             **common, "method": method, "final_success": rates,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
         print(f"[imitation] {method} success per seed {rates}")
