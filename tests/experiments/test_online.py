@@ -36,8 +36,16 @@ def test_iterations_count_low_level_steps():
     assert online.build(cfg, "sac", None)[-1] == 100
 
 
-@pytest.mark.slow
-def test_tiny_cli_run(tmp_path):
+# One tiny setting for the CLI run and the time-limit test: the time-limit test's sac_bc then
+# compiles the very programs the CLI run compiled, and the session's compilation cache
+# (tests/conftest.py) serves them.
+TINY = dict(env="pointmaze-umaze", reward="dense", seeds="0,1", env_steps=400, num_envs=4, updates_per_step=1,
+            batch_size=16, buffer_size=256, learning_starts=16, actor_hidden=(16, 16), critic_hidden=(16,),
+            bc_steps=10, evals=2, eval_episodes=2, eval_horizon=30, log_every=5, progress=False)
+
+
+def _tiny_inputs(tmp_path):
+    """Random-init primitives (c=5, dim z 2) and a 200-transition random dataset, saved."""
     from opal_jax.agents.opal import OPALConfig, init_params
     from opal_jax.data import Dataset, write_d4rl
     from opal_jax.primitives import Primitives
@@ -48,13 +56,24 @@ def test_tiny_cli_run(tmp_path):
     ds = Dataset.from_arrays(rng.normal(size=(200, 4)).astype(np.float32),
                              rng.uniform(-1, 1, size=(200, 2)).astype(np.float32))
     write_d4rl(ds, str(tmp_path / "d.hdf5"))
+    return str(tmp_path / "prim"), str(tmp_path / "d.hdf5"), ds
+
+
+def _argv(settings: dict) -> list[str]:
+    argv = []
+    for k, v in settings.items():
+        if k == "progress":
+            argv += [] if v else ["--no-progress"]
+        else:
+            argv += [f"--{k.replace('_', '-')}", *map(str, v if isinstance(v, tuple) else (v,))]
+    return argv
+
+
+@pytest.mark.slow
+def test_tiny_cli_run(tmp_path):
+    prim, data, _ = _tiny_inputs(tmp_path)
     out = tmp_path / "results"
-    argv = ["--env", "pointmaze-umaze", "--reward", "dense", "--seeds", "0,1", "--methods", "sac_opal,sac_bc",
-            "--dataset", str(tmp_path / "d.hdf5"), "--primitives", str(tmp_path / "prim"),
-            "--env-steps", "400", "--num-envs", "4", "--updates-per-step", "1", "--batch-size", "16",
-            "--buffer-size", "256", "--learning-starts", "16", "--actor-hidden", "16", "16", "--critic-hidden", "16",
-            "--bc-steps", "10", "--evals", "2", "--eval-episodes", "2", "--eval-horizon", "30", "--log-every", "5",
-            "--out", str(out), "--no-progress"]
+    argv = _argv(TINY) + ["--methods", "sac_opal,sac_bc", "--dataset", data, "--primitives", prim, "--out", str(out)]
     assert online.main(argv) == 0
     for name, transitions_per_step in (("sac_opal_dense", 5), ("sac_bc_dense", 1)):
         r = json.loads((out / "pointmaze-umaze-diverse" / f"{name}.json").read_text())
@@ -71,11 +90,9 @@ def test_tiny_cli_run(tmp_path):
 
 def test_time_limit_stops_evaluates_and_reports(tmp_path):
     """A budget no chunk fits in: one chunk of loop steps runs, then the final evaluation."""
-    cfg = online.OnlineExpConfig(env="pointmaze-umaze", reward="dense", env_steps=400, num_envs=4,
-                                 updates_per_step=1, batch_size=16, buffer_size=256, learning_starts=16,
-                                 actor_hidden=(16,), critic_hidden=(16,), evals=2, eval_episodes=2,
-                                 eval_horizon=20, log_every=5, time_limit=1e-6, progress=False)
-    r = online.run_method(cfg, "sac", [0, 1])
+    _, _, ds = _tiny_inputs(tmp_path)
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6)
+    r = online.run_method(cfg, "sac_bc", [0, 1], dataset_fn=lambda: ds)
     assert r["iterations"] == 100 and r["iterations_done"] == 5 and r["stopped_by_time_limit"]
     assert r["curves"]["loop_step"] == [5] and len(r["final_success"]) == 2
     assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]  # 5 loop steps x 4 envs, flat actions

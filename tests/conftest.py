@@ -1,0 +1,20 @@
+"""Test-session setup: one persistent XLA compilation cache per pytest session.
+
+Several tests compile the same program twice on purpose (a run, then its resume; a CLI call,
+then the same call again); with the cache the second compile is a disk read. The cache lives in
+pytest's session temp dir, so every session (CI's clean clone included) starts empty and no
+test can pass on another session's compiled code.
+"""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache(tmp_path_factory):
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla_cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    yield
