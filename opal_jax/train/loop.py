@@ -320,12 +320,13 @@ def train(
             step += cfg.log_every
             record([{"step": step, "run": r, **{k: float(np.asarray(v)[r]) for k, v in metrics.items()}}
                     for r in range(n_runs)])
-            for k, v in metrics.items():
-                if not np.all(np.isfinite(np.asarray(v))):
-                    raise FloatingPointError(
-                        f"[{cfg.desc}] metric '{k}' is not finite at step {step}: {np.asarray(v)}; "
-                        "lower the learning rate or check the data for outliers"
-                    )
+            bad = {k: np.asarray(v) for k, v in metrics.items() if not np.all(np.isfinite(np.asarray(v)))}
+            if bad:
+                shown = "; ".join(f"'{k}': {v}" for k, v in bad.items())
+                raise FloatingPointError(
+                    f"[{cfg.desc}] metrics not finite at step {step} ({shown}); "
+                    "lower the learning rate or check the data for outliers"
+                )
             if bar is not None:
                 bar.update(cfg.log_every)
                 post = {k: f"{float(np.mean(v)):.4g}" for k, v in list(metrics.items())[:4]}
