@@ -83,6 +83,9 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     """Weight of KL(pi_psi(.|s) || rho(.|s)) in the latent reward."""
     init_alpha: float = 0.1
     """Initial SAC temperature."""
+    reward_scale: float = 1.0
+    """Factor on the env reward before the KL penalty (the sparse reward's values are small
+    next to `kl_weight * KL`)."""
     bc_steps: int = 20_000
     """BC updates on the dataset for sac_bc's actor."""
     evals: int = 10
@@ -91,6 +94,9 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     """Episodes per evaluation and seed (D4RL: 100)."""
     eval_horizon: int | None = None
     """Evaluation episode length; None: the env's."""
+    eval_sampled: bool = False
+    """Also evaluate the stochastic policy (actions / latents sampled from the actor), on the
+    same episodes, reported as `success_sampled` next to the deterministic `success`."""
     log_every: int = 10
     """Loop steps per jitted chunk."""
     time_limit: float = 0.0
@@ -98,6 +104,8 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     boundary in time, evaluates and writes the results with the env steps reached."""
     out: str = "results"
     """Results root."""
+    tag: str = ""
+    """Suffix of the results name (`<method>_<reward>_<tag>.json`), for runs with other settings."""
     progress: bool = True
     """Progress bars."""
 
@@ -112,6 +120,13 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.time_limit < 0:
             raise ConfigError(f"--time-limit must be >= 0 seconds, got {self.time_limit}")
+        if not (0.0 < self.gamma <= 1.0):
+            raise ConfigError(f"--gamma must be in (0, 1], got {self.gamma}")
+        if self.tag and not all(ch.isalnum() or ch in "-_." for ch in self.tag):
+            raise ConfigError(f"--tag may hold only letters, digits, '-', '_' and '.', got {self.tag!r}")
+
+    def result_name(self, method: str) -> str:
+        return f"{method}_{self.reward}" + (f"_{self.tag}" if self.tag else "")
 
 
 def _primitives_decode(prim, obs, z, key):
@@ -132,7 +147,7 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
     base = cached_env(spec.env_name, reward_type=cfg.reward)
     episodic = EpisodeWrapper(base, base.horizon)
     hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
-                        kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0)
+                        kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0, reward_scale=cfg.reward_scale)
     if method == "sac_opal":
         env = LatentActionWrapper(episodic, _primitives_decode, prim.c, cfg.gamma, latent_size=prim.latent_dim)
         sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim, squash=False,
@@ -178,18 +193,20 @@ def bc_actor_params(cfg: OnlineExpConfig, sac_cfg, seeds, dataset):
 
 
 @functools.lru_cache(maxsize=8)
-def _flat_policy(sac_cfg):
+def _flat_policy(sac_cfg, deterministic=True):
     from opal_jax.agents import sac
 
-    return lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=True)
+    return lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=deterministic)
 
 
 @functools.lru_cache(maxsize=8)
-def _latent_policy(sac_cfg, c):
+def _latent_policy(sac_cfg, c, deterministic=True):
+    """The hierarchical policy: pi_psi picks z (its mean, or a sample) every c steps, the
+    primitive policy's mode acts."""
     from opal_jax.agents import sac
     from opal_jax.envs.hierarchical import hierarchical_policy
 
-    task = lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=True)
+    task = lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=deterministic)
     return hierarchical_policy(task, _primitives_decode, c)
 
 
@@ -213,20 +230,29 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         # hparams and in the optimiser state); the trainer donates the state, so copy each leaf
         state = jax.tree.map(lambda x: jnp.array(x, copy=True), state)
 
-    if method == "sac_opal":
-        pol = _latent_policy(sac_cfg, prim.c)
-        evaluate = make_seed_evaluator(eval_env, pol, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
+    def evaluator(deterministic):
+        # the same episodes (key_offset) for both evaluations: they differ only in the policy
+        if method == "sac_opal":
+            pol = _latent_policy(sac_cfg, prim.c, deterministic)
+            return make_seed_evaluator(eval_env, pol, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
                                        init_carry=pol.init(prim.latent_dim), key_offset=2_000_003)
+        return make_seed_evaluator(eval_env, _flat_policy(sac_cfg, deterministic), seeds, cfg.eval_episodes,
+                                   horizon=cfg.eval_horizon, key_offset=2_000_003)
+
+    if method == "sac_opal":
         params_of = lambda actor: HierarchicalParams(actor, jax.tree.map(
             lambda x: jnp.broadcast_to(x, (len(seeds),) + x.shape), prim))
     else:
-        evaluate = make_seed_evaluator(eval_env, _flat_policy(sac_cfg), seeds, cfg.eval_episodes,
-                                       horizon=cfg.eval_horizon, key_offset=2_000_003)
         params_of = lambda actor: actor
+    evaluate = evaluator(True)
+    evaluate_sampled = evaluator(False) if cfg.eval_sampled else None
 
     def eval_fn(st, step):
-        return {"success": np.asarray(evaluate(params_of(st.sac.actor_params))),
-                "env_steps": np.asarray(jax.device_get(st.env_steps))}
+        out = {"success": np.asarray(evaluate(params_of(st.sac.actor_params))),
+               "env_steps": np.asarray(jax.device_get(st.env_steps))}
+        if evaluate_sampled is not None:
+            out["success_sampled"] = np.asarray(evaluate_sampled(params_of(st.sac.actor_params)))
+        return out
 
     log_every = min(cfg.log_every, iterations)
     eval_every = max(1, iterations // cfg.evals)
@@ -237,10 +263,17 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
                 state=state)
     rows = [r for r in res.history if "eval/success" in r]
     steps = sorted({r["step"] for r in rows})
-    curve_steps = [[next(r["eval/env_steps"] for r in rows if r["step"] == s and r["run"] == i) for s in steps]
-                   for i in range(len(seeds))]
-    curve_success = [[next(r["eval/success"] for r in rows if r["step"] == s and r["run"] == i) for s in steps]
-                     for i in range(len(seeds))]
+    def per_seed(key):
+        return [[next(r[key] for r in rows if r["step"] == s and r["run"] == i) for s in steps]
+                for i in range(len(seeds))]
+
+    curve_steps = per_seed("eval/env_steps")
+    curve_success = per_seed("eval/success")
+    sampled = {}
+    if cfg.eval_sampled:
+        curve_sampled = per_seed("eval/success_sampled")
+        sampled = {"final_success_sampled": [c[-1] for c in curve_sampled],
+                   "final_success_sampled_mean": float(np.mean([c[-1] for c in curve_sampled]))}
     train_rows = [r for r in res.history if "critic_loss" in r]
     return {
         "method": method, "reward": cfg.reward, "seeds": seeds,
@@ -248,7 +281,9 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         # 'step' (the x axis table/plots read) is low-level env steps, mean over seeds; the
         # per-seed counts differ slightly when episodes end inside a latent action
         "curves": {"step": np.mean(np.asarray(curve_steps, float), axis=0).tolist(), "x": "env_steps",
-                   "env_steps": curve_steps, "success": curve_success, "loop_step": steps},
+                   "env_steps": curve_steps, "success": curve_success, "loop_step": steps,
+                   **({"success_sampled": curve_sampled} if cfg.eval_sampled else {})},
+        **sampled,
         "eval_episodes": cfg.eval_episodes,
         "train_curves": {k: [[r[k] for r in train_rows if r["run"] == i] for i in range(len(seeds))]
                          for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior")
@@ -269,8 +304,11 @@ def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
     for method, r in results.items():
         x = np.mean(np.asarray(r["curves"]["env_steps"], float), axis=0)
         y = 100 * np.asarray(r["curves"]["success"], float)
-        ax.plot(x, y.mean(0), label=method)
-        ax.fill_between(x, y.min(0), y.max(0), alpha=0.2)
+        line, = ax.plot(x, y.mean(0), label=method)
+        ax.fill_between(x, y.min(0), y.max(0), alpha=0.2, color=line.get_color())
+        if "success_sampled" in r["curves"]:
+            ys = 100 * np.asarray(r["curves"]["success_sampled"], float)
+            ax.plot(x, ys.mean(0), ls="--", color=line.get_color(), label=f"{method} (sampled)")
     ax.set_xlabel("low-level env steps")
     ax.set_ylabel("success rate (%)")
     ax.set_title(title)
@@ -302,19 +340,20 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
         r.update(env=env_id, config=dataclasses.asdict(cfg), device=device_name(),
                  command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
         results[method] = r
-        name = f"{method}_{cfg.reward}"
+        name = cfg.result_name(method)
         written[name] = write_results(cfg.out, env_id, name, r)
-        print(f"[online] {name}: final success per seed {r['final_success']} "
+        sampled = f" (sampled policy: {r['final_success_sampled']})" if cfg.eval_sampled else ""
+        print(f"[online] {name}: final success per seed {r['final_success']}{sampled} "
               f"after {np.mean([c[-1] for c in r['curves']['env_steps']]):.3g} env steps, {r['wall_clock_s']:.0f}s")
-    # the picture compares every method that has a results file for this reward, including
-    # those of earlier calls (methods are often run one call each)
-    for method in ("sac_opal", "sac", "sac_bc"):
-        path = os.path.join(cfg.out, env_id, f"{method}_{cfg.reward}.json")
+    # the picture compares every method that has a results file for this reward and tag,
+    # including those of earlier calls (methods are often run one call each)
+    for method in METHODS:
+        path = os.path.join(cfg.out, env_id, f"{cfg.result_name(method)}.json")
         if method not in results and os.path.exists(path):
             with open(path) as f:
                 results[method] = json.load(f)
-    results = {m: results[m] for m in ("sac_opal", "sac", "sac_bc") if m in results}
-    plot = os.path.join(cfg.out, env_id, f"online_{cfg.reward}.png")
+    results = {m: results[m] for m in METHODS if m in results}
+    plot = os.path.join(cfg.out, env_id, f"online_{cfg.reward}" + (f"_{cfg.tag}" if cfg.tag else "") + ".png")
     plot_curves(results, plot, f"{env_id} ({cfg.reward} reward), {len(seeds)} seeds")
     print(f"[online] wrote {sorted(written.values())} and {plot}")
     return written

@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # One device call of online RL on antmaze-medium (issue 6), runs ONE AFTER ANOTHER:
-#   bash experiments/gpu/online_antmaze.sh PRIMITIVES "methods:reward:seconds ..."
+#   bash experiments/gpu/online_antmaze.sh PRIMITIVES "methods:reward:seconds[:extra,args] ..."
 # e.g. PRIMITIVES=runs/gpu/antmaze-medium-diverse/opal/primitives/seed_0 (from offline_antmaze.sh
 # PRETRAIN=... on the same warm machine, or carried in), plan "sac_opal:sparse:230 sac_opal:dense:230".
 # Each run is `online --time-limit <seconds>`: it stops in time, evaluates and writes its results
 # with the env steps reached. sac_bc needs the dataset (regenerated here unless data/ has it).
+# An optional 4th field is more `online` arguments, commas for spaces, e.g.
+# "sac_opal:sparse:230:--kl-weight,0.001,--eval-sampled,--tag,kl0.001" (give a --tag, so the
+# run does not overwrite the default-settings results).
 # Results and logs come back as $OUT/online.tgz. Run from the repo root (the `run` tool,
 # carry=[".whl"] plus the primitives if they are carried in).
 set -u
@@ -18,15 +21,16 @@ export PYTHONUNBUFFERED=1
 ENV=antmaze-medium-diverse; DATA=data/$ENV.hdf5
 COMMON="--env antmaze-medium --seeds 0,1,2,3 --evals 5 --eval-episodes 100 --out runs/gpu/results --no-progress"
 for job in $PLAN; do
-  IFS=: read -r methods reward t <<< "$job"
+  IFS=: read -r methods reward t extra <<< "$job"
+  extra=${extra//,/ }; tag=$(sed -n 's/.*--tag \([^ ]*\).*/_\1/p' <<< "$extra")
   case $methods in
     sac_opal) ARGS="--primitives $PRIM --env-steps ${OPAL_STEPS:-2500000} --num-envs 1024 --updates-per-step 256 --learning-starts 20000";;
     *) [ -f "$DATA" ] || python3 -m opal_jax data generate --env $ENV --seed 0 --out "$DATA" 2>&1 | tail -2
        ARGS="--dataset $DATA --env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;
   esac
   timeout $(( t + 120 )) python3 -m opal_jax online $COMMON --reward "$reward" --methods "$methods" $ARGS \
-    --time-limit "$t" > "runs/gpu/logs/online_${methods//,/_}_$reward.log" 2>&1
-  grep -vE "warp|^\s*$" "runs/gpu/logs/online_${methods//,/_}_$reward.log" | tail -4
+    --time-limit "$t" $extra > "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" 2>&1
+  grep -vE "warp|^\s*$" "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" | tail -4
   echo "after $(( $(date +%s) - T0 )) s"
 done
 tar czf "$OUT/online.tgz" runs/gpu/results runs/gpu/logs

@@ -21,6 +21,12 @@ def test_bad_config():
         online.OnlineExpConfig(num_envs=0)
     with pytest.raises(ConfigError):
         online.OnlineExpConfig(time_limit=-1.0)
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(gamma=1.5)
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(tag="a/b")
+    assert online.OnlineExpConfig(reward="dense", tag="kl0.01").result_name("sac_opal") == "sac_opal_dense_kl0.01"
+    assert online.OnlineExpConfig(reward="sparse").result_name("sac") == "sac_sparse"
 
 
 def test_iterations_count_low_level_steps():
@@ -73,9 +79,10 @@ def _argv(settings: dict) -> list[str]:
 def test_tiny_cli_run(tmp_path):
     prim, data, _ = _tiny_inputs(tmp_path)
     out = tmp_path / "results"
-    argv = _argv(TINY) + ["--methods", "sac_opal,sac_bc", "--dataset", data, "--primitives", prim, "--out", str(out)]
+    argv = _argv(TINY) + ["--methods", "sac_opal,sac_bc", "--dataset", data, "--primitives", prim, "--out", str(out),
+                            "--tag", "t1"]
     assert online.main(argv) == 0
-    for name, transitions_per_step in (("sac_opal_dense", 5), ("sac_bc_dense", 1)):
+    for name, transitions_per_step in (("sac_opal_dense_t1", 5), ("sac_bc_dense_t1", 1)):
         r = json.loads((out / "pointmaze-umaze-diverse" / f"{name}.json").read_text())
         assert r["seeds"] == [0, 1] and len(r["final_success"]) == 2
         steps = np.asarray(r["curves"]["env_steps"])
@@ -85,7 +92,8 @@ def test_tiny_cli_run(tmp_path):
         assert steps[0, -1] <= r["iterations"] * 4 * transitions_per_step
         assert steps[0, -1] >= 0.5 * r["iterations"] * 4 * transitions_per_step
         assert np.all(np.isfinite(r["train_curves"]["critic_loss"]))
-    assert (out / "pointmaze-umaze-diverse" / "online_dense.png").exists()
+    assert (out / "pointmaze-umaze-diverse" / "online_dense_t1.png").exists()
+    assert not (out / "pointmaze-umaze-diverse" / "sac_opal_dense.json").exists()  # the tag names the files
 
 
 def test_time_limit_stops_evaluates_and_reports(tmp_path):
@@ -96,3 +104,15 @@ def test_time_limit_stops_evaluates_and_reports(tmp_path):
     assert r["iterations"] == 100 and r["iterations_done"] == 5 and r["stopped_by_time_limit"]
     assert r["curves"]["loop_step"] == [5] and len(r["final_success"]) == 2
     assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]  # 5 loop steps x 4 envs, flat actions
+    assert "success_sampled" not in r["curves"]
+
+
+def test_sampled_evaluation_is_reported_next_to_the_deterministic_one(tmp_path):
+    """--eval-sampled: a second success curve of the stochastic policy on the same episodes."""
+    _, _, ds = _tiny_inputs(tmp_path)
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, eval_sampled=True)
+    r = online.run_method(cfg, "sac_bc", [0, 1], dataset_fn=lambda: ds)
+    sampled = np.asarray(r["curves"]["success_sampled"])
+    assert sampled.shape == np.asarray(r["curves"]["success"]).shape == (2, 1)
+    assert np.all((sampled >= 0) & (sampled <= 1))
+    assert r["final_success_sampled"] == list(sampled[:, -1])
