@@ -32,6 +32,6 @@ for job in $PLAN; do
     --time-limit "$t" $extra > "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" 2>&1
   grep -vE "warp|^\s*$" "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" | tail -4
   echo "after $(( $(date +%s) - T0 )) s"
+  tar czf "$OUT/online.tgz" runs/gpu/results runs/gpu/logs  # after every run: a cut-off call keeps the finished ones
 done
-tar czf "$OUT/online.tgz" runs/gpu/results runs/gpu/logs
 echo "call took $(( $(date +%s) - T0 )) s"; ls -la "$OUT"
