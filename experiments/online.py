@@ -120,6 +120,8 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.time_limit < 0:
             raise ConfigError(f"--time-limit must be >= 0 seconds, got {self.time_limit}")
+        if not self.reward_scale > 0:
+            raise ConfigError(f"--reward-scale must be > 0, got {self.reward_scale}")
         if not (0.0 < self.gamma <= 1.0):
             raise ConfigError(f"--gamma must be in (0, 1], got {self.gamma}")
         if self.tag and not all(ch.isalnum() or ch in "-_." for ch in self.tag):
@@ -263,6 +265,7 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
                 state=state)
     rows = [r for r in res.history if "eval/success" in r]
     steps = sorted({r["step"] for r in rows})
+
     def per_seed(key):
         return [[next(r[key] for r in rows if r["step"] == s and r["run"] == i) for s in steps]
                 for i in range(len(seeds))]

@@ -24,6 +24,8 @@ def test_bad_config():
     with pytest.raises(ConfigError):
         online.OnlineExpConfig(gamma=1.5)
     with pytest.raises(ConfigError):
+        online.OnlineExpConfig(reward_scale=0.0)
+    with pytest.raises(ConfigError):
         online.OnlineExpConfig(tag="a/b")
     assert online.OnlineExpConfig(reward="dense", tag="kl0.01").result_name("sac_opal") == "sac_opal_dense_kl0.01"
     assert online.OnlineExpConfig(reward="sparse").result_name("sac") == "sac_sparse"
