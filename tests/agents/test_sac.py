@@ -43,11 +43,12 @@ def test_kl_penalty_needs_gaussian_actor():
                              jnp.zeros((1, 2)), 1.0)
 
 
-def test_kl_weight_enters_the_critic_target():
-    """With a prior, Q regresses on r - w*KL; check against the target computed by hand."""
+@pytest.mark.parametrize("reward_scale", [1.0, 3.0])
+def test_kl_weight_enters_the_critic_target(reward_scale):
+    """With a prior, Q regresses on scale*r - w*KL; check against the target computed by hand."""
     cfg = sac.SACConfig(obs_dim=2, action_dim=2, actor_hidden=(8,), critic_hidden=(8,), squash=False,
                         batch_size=4)
-    hp = sac.SACHParams(kl_weight=2.0, critic_lr=0.0, actor_lr=0.0, alpha_lr=0.0, tau=0.0)
+    hp = sac.SACHParams(kl_weight=2.0, critic_lr=0.0, actor_lr=0.0, alpha_lr=0.0, tau=0.0, reward_scale=reward_scale)
     st = sac.init(jax.random.PRNGKey(0), cfg, hp)
     prior_fn = lambda obs: (obs, 0.1 * obs)
     batch = sac.Transition(obs=jnp.ones((4, 2)), action=jnp.zeros((4, 2)), reward=jnp.ones(4),
@@ -56,7 +57,7 @@ def test_kl_weight_enters_the_critic_target():
     dist = sac.policy_dist(cfg, st.actor_params, batch.obs)
     kl = sac.kl_to_prior(dist, *prior_fn(batch.obs))
     q = cfg.critic().apply(st.critic_params, batch.obs, batch.action)
-    expected = 0.5 * np.mean(np.sum((np.asarray(q) - (1.0 - 2.0 * np.asarray(kl))) ** 2, axis=0))
+    expected = 0.5 * np.mean(np.sum((np.asarray(q) - (reward_scale * 1.0 - 2.0 * np.asarray(kl))) ** 2, axis=0))
     np.testing.assert_allclose(m["critic_loss"], expected, rtol=1e-5)
     np.testing.assert_allclose(m["kl_prior_data"], np.mean(kl), rtol=1e-5)
 
