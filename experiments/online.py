@@ -250,10 +250,10 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
     evaluate_sampled = evaluator(False) if cfg.eval_sampled else None
 
     def eval_fn(st, step):
-        out = {"success": np.asarray(evaluate(params_of(st.sac.actor_params))),
-               "env_steps": np.asarray(jax.device_get(st.env_steps))}
+        params = params_of(st.sac.actor_params)
+        out = {"success": np.asarray(evaluate(params)), "env_steps": np.asarray(jax.device_get(st.env_steps))}
         if evaluate_sampled is not None:
-            out["success_sampled"] = np.asarray(evaluate_sampled(params_of(st.sac.actor_params)))
+            out["success_sampled"] = np.asarray(evaluate_sampled(params))
         return out
 
     log_every = min(cfg.log_every, iterations)
@@ -356,7 +356,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
             with open(path) as f:
                 results[method] = json.load(f)
     results = {m: results[m] for m in METHODS if m in results}
-    plot = os.path.join(cfg.out, env_id, f"online_{cfg.reward}" + (f"_{cfg.tag}" if cfg.tag else "") + ".png")
+    plot = os.path.join(cfg.out, env_id, f"{cfg.result_name('online')}.png")  # online_<reward>[_<tag>]
     plot_curves(results, plot, f"{env_id} ({cfg.reward} reward), {len(seeds)} seeds")
     print(f"[online] wrote {sorted(written.values())} and {plot}")
     return written
