@@ -210,11 +210,12 @@ def _adam(lr):
     return optax.inject_hyperparams(optax.adam)(learning_rate=lr)
 
 
-def make_bc(in_dim: int, out_dim: int, hidden: tuple[int, ...], lr: float, batch_size: int):
+def make_bc(in_dim: int, out_dim: int, hidden: tuple[int, ...], lr: float, batch_size: int, x_noise=None):
     """Gaussian max-likelihood regression s -> y (`agents.bc.net_update`) on
-    data = {'x': (N, in_dim), 'y': (N, out_dim)}. -> (net, init_fn, step_fn)."""
+    data = {'x': (N, in_dim), 'y': (N, out_dim)}, with Gaussian input noise of std `x_noise`
+    (per input dim; None: none). -> (net, init_fn, step_fn)."""
     net = gaussian_policy(out_dim, hidden)
-    step = bc.make_net_step_fn(net, batch_size)
+    step = bc.make_net_step_fn(net, batch_size, x_noise)
     return net, lambda key: bc.init_net(key, net, in_dim, lr), lambda state, data, key: step(
         state, (data["x"], data["y"]), key)
 
@@ -226,19 +227,24 @@ class BCOpalState:
     decoder_opt: Any
 
 
+def bc_opal_state(prim, task: bc.BCState, decoder_lr: float) -> BCOpalState:
+    """BC+OPAL's state around a task-policy state: the pretrained decoder and a fresh Adam for it."""
+    dec = prim.params["decoder"]
+    return BCOpalState(task, dec, _adam(decoder_lr).init(dec))
+
+
 def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, batch_size: int,
-                 finetune_steps: int = 0):
+                 finetune_steps: int = 0, x_noise=None):
     """Task-policy BC on (s_k, z_k) every step and latent-conditioned BC of the decoder on the
     same windows during the first `finetune_steps` steps (0: never). A few hundred windows of
     10 demos are quickly over-fit by the decoder, hence the separate, short budget.
     data = {'x', 'y' (z labels), 'win_obs', 'win_act'}."""
     from opal_jax import primitives as P
 
-    net, task_init, task_step = make_bc(prim.config.obs_dim, prim.latent_dim, hidden, lr, batch_size)
+    net, task_init, task_step = make_bc(prim.config.obs_dim, prim.latent_dim, hidden, lr, batch_size, x_noise)
 
     def init_fn(key):
-        dec = prim.params["decoder"]
-        return BCOpalState(task_init(key), dec, _adam(decoder_lr).init(dec))
+        return bc_opal_state(prim, task_init(key), decoder_lr)
 
     def step_fn(state, data, key):
         k_task, k_dec = jax.random.split(key)
@@ -398,6 +404,15 @@ class ImitationConfig(DataAndPrimitivesConfig):
     3e-4; 2000 at 1e-5) scored below frozen primitives (docs/notes/online.md), hence 0."""
     label: str = "mean"
     """Latent labels: 'mean' of q(z|tau) or a 'sample'."""
+    obs_noise: float = 0.0
+    """Input-noise augmentation of every BC fit on the demos (task policy, bc, bc_pretrained):
+    Gaussian noise of this many per-dimension standard deviations of the demo states is added
+    to each sampled state (0 = none)."""
+    task_pretrain_steps: int = 0
+    """BC+OPAL: BC updates of the task policy pi_psi(z|s) on encoder-labelled windows of the
+    undirected dataset before the demos, the high-level counterpart of bc_pretrained (0 = none)."""
+    task_pretrain_windows: int = 200_000
+    """How many of the dataset's windows (a fixed random subset) are labelled for that (0 = all)."""
     demo_noise: float = 0.1
     """Gaussian action noise of the expert (its demos are stochastic, as the paper's)."""
     demo_seed: int = 10_000
@@ -423,6 +438,9 @@ class ImitationConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
+        for name in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
 
 @functools.lru_cache(maxsize=8)
@@ -480,6 +498,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
               "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name()}
     written = {}
     demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
+    x_noise = (jnp.asarray(cfg.obs_noise * demo_ds.observations.std(axis=0), jnp.float32)
+               if cfg.obs_noise > 0 else None)
 
     if "bc_opal" in methods:
         t0 = time.time()
@@ -494,9 +514,23 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         data = {"x": jnp.asarray(win.observations[:, 0]), "y": z, "win_obs": jnp.asarray(win.observations),
                 "win_act": jnp.asarray(win.actions)}
         net, init_fn, step_fn = make_bc_opal(prim, cfg.policy_hidden, cfg.lr, cfg.decoder_lr, cfg.batch_size,
-                                             cfg.finetune_steps)
+                                             cfg.finetune_steps, x_noise)
+        state, pretrained_on = None, 0
+        if cfg.task_pretrain_steps > 0:
+            from opal_jax.data.relabel import label_windows
+
+            s0, z_ds = label_windows(prim, dataset(), c, cfg.task_pretrain_windows, seed=cfg.data_seed)
+            pretrained_on = len(s0)
+            print(f"[imitation] task-policy pretraining on {pretrained_on} encoder-labelled dataset windows")
+            _, pre_init, pre_step = make_bc(prim.config.obs_dim, prim.latent_dim, cfg.policy_hidden, cfg.lr,
+                                            cfg.batch_size)
+            pre = train(pre_init, pre_step, {"x": jnp.asarray(s0), "y": jnp.asarray(z_ds)},
+                        TrainConfig(cfg.task_pretrain_steps, log_every(cfg.task_pretrain_steps),
+                                    progress=cfg.progress, desc="task pretrain"), seeds).state
+            # then the demos with a fresh optimiser, as bc_pretrained does
+            state = jax.vmap(lambda t: bc_opal_state(prim, bc.init_params(t.params, cfg.lr), cfg.decoder_lr))(pre)
         res = train(init_fn, step_fn, data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
-                                                          progress=cfg.progress, desc="bc_opal"), seeds)
+                                                          progress=cfg.progress, desc="bc_opal"), seeds, state=state)
         task_fn = lambda p, obs, k: net.apply(p, obs).mode()
         # the policy's primitive params are the (per-seed) fine-tuned decoder; the rest of prim is shared
         decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
@@ -506,6 +540,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                              init_carry=hp.init(prim.latent_dim))
         written["bc_opal"] = write_results(cfg.out, env_id, tag, {
             **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
+            "task_pretrain_windows": pretrained_on,
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
             "wall_clock_s": time.time() - t0})
         print(f"[imitation] bc_opal success per seed {rates}")
@@ -514,12 +549,14 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         if method not in methods:
             continue
         t0 = time.time()
-        net, init_fn, step_fn = make_bc(demo_ds.obs_dim, demo_ds.action_dim, cfg.policy_hidden, cfg.lr, cfg.batch_size)
+        net, init_fn, step_fn = make_bc(demo_ds.obs_dim, demo_ds.action_dim, cfg.policy_hidden, cfg.lr,
+                                        cfg.batch_size, x_noise)
         state = None
         if method == "bc_pretrained":
             ds = dataset()
             full = {"x": jnp.asarray(ds.observations), "y": jnp.asarray(ds.actions)}
-            state = train(init_fn, step_fn, full, TrainConfig(cfg.pretrain_bc_steps, log_every(cfg.pretrain_bc_steps),
+            _, _, pre_step = make_bc(demo_ds.obs_dim, demo_ds.action_dim, cfg.policy_hidden, cfg.lr, cfg.batch_size)
+            state = train(init_fn, pre_step, full, TrainConfig(cfg.pretrain_bc_steps, log_every(cfg.pretrain_bc_steps),
                                                               progress=cfg.progress, desc="bc pretrain"), seeds).state
             # a fresh optimiser for the demo phase, as a separate fine-tuning run would have
             state = jax.vmap(lambda s: bc.init_params(s.params, cfg.lr))(state)

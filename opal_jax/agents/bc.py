@@ -108,13 +108,19 @@ def update(state: BCState, batch: Transitions, cfg: BCConfig) -> tuple[BCState, 
     return net_update(state, policy_net(cfg), batch.observations, batch.actions)
 
 
-def make_net_step_fn(net: Any, batch_size: int) -> Callable:
-    """`step_fn(state, (x, y), key)` for `train/loop.train`: `net_update` on a uniform batch."""
+def make_net_step_fn(net: Any, batch_size: int, x_noise: Any = None) -> Callable:
+    """`step_fn(state, (x, y), key)` for `train/loop.train`: `net_update` on a uniform batch.
+    `x_noise` (None, a scalar or one scale per input dim): Gaussian noise of that std is added
+    to the sampled inputs (input-noise augmentation against compounding errors)."""
 
     def step_fn(state, data, key):
         x, y = data
         idx = jax.random.randint(key, (batch_size,), 0, x.shape[0])
-        return net_update(state, net, x[idx], y[idx])
+        xb = x[idx]
+        if x_noise is not None:
+            noise = jax.random.normal(jax.random.fold_in(key, 1), xb.shape, xb.dtype)
+            xb = xb + jnp.asarray(x_noise, xb.dtype) * noise
+        return net_update(state, net, xb, y[idx])
 
     return step_fn
 

@@ -6,6 +6,8 @@
   terminal are masked (no reward, no encoder input) and `done = 1`.
 * `relabel_low_level` -> `D_lo`: `(tau, z)` pairs for fine-tuning the primitive policy with
   latent-conditioned BC.
+* `label_windows` -> `(s_0, z)` of (a random subset of) the full windows: a task policy's BC
+  pretraining data (few-shot imitation).
 * `flat_transitions` -> the usual (s, a, r, s', done) of flat offline RL: the same code at c = 1
   with the dataset's action in place of z.
 
@@ -210,6 +212,23 @@ def encode_windows(primitives: Any, dataset: Dataset, index: np.ndarray, mask: n
         z = run(params, obs, act, jnp.asarray(idx), jnp.asarray(m), jax.random.fold_in(key, i))
         out.append(np.asarray(z)[:n])
     return np.concatenate(out).astype(np.float32)
+
+
+def label_windows(primitives: Any, dataset: Dataset, c: int, num_windows: int = 0, seed: int = 0,
+                  z_mode: str = "mean", chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """(s_0, z) for the dataset's full length-c windows (`window_starts`), every one or
+    `num_windows` of them drawn without replacement (numpy seed `seed`): (state, latent) pairs
+    to fit a task policy pi(z | s) by BC on the undirected data (imitation's task pretraining)."""
+    _check(dataset, c, 0.99)
+    if num_windows < 0:
+        raise ConfigError(f"num_windows must be >= 0, got {num_windows}")
+    starts = window_starts(dataset, c)
+    if 0 < num_windows < starts.size:
+        starts = np.sort(np.random.default_rng(seed).choice(starts, num_windows, replace=False))
+    index = (starts[:, None] + np.arange(c)[None, :]).astype(np.int32)
+    z = encode_windows(primitives, dataset, index, np.ones(index.shape, np.float32), z_mode,
+                       jax.random.PRNGKey(seed), chunk)
+    return dataset.observations[starts].astype(np.float32), z
 
 
 def relabel(primitives: Any, dataset: Dataset, c: int, gamma: float, z_mode: str = "mean",

@@ -59,3 +59,27 @@ def test_latent_bc_lowers_decoder_nll_and_touches_only_the_decoder():
     nll1 = float(nll_of(state))
     assert nll1 < nll0 - 0.5
     assert jax.tree.structure(state.params) == jax.tree.structure(params["decoder"])
+
+
+def test_input_noise_gives_the_regression_dilution_of_a_gaussian_toy():
+    """y = x0 + x1 with x ~ N(0, I); noise of std (1, 0) on the inputs makes the best Gaussian
+    fit E[y | x0 + e, x1] = (x0 + e) / 2 + x1 with std sqrt(1/2) (x0 | x0 + e is N(x~/2, 1/2))."""
+    from opal_jax.nets.actors import GaussianActor
+
+    net = GaussianActor(1, (64, 64), squash=False)
+    x = jax.random.normal(jax.random.PRNGKey(0), (8192, 2))
+    data = (x, x[:, :1] + x[:, 1:])
+
+    @functools.partial(jax.jit, static_argnums=(0,))
+    def fit(noisy):
+        step_fn = bc.make_net_step_fn(net, 512, jnp.array([1.0, 0.0]) if noisy else None)
+        st = bc.init_net(jax.random.PRNGKey(1), net, 2, 3e-3)
+        return jax.lax.scan(lambda s, k: step_fn(s, data, k), st, jax.random.split(jax.random.PRNGKey(2), 3000))[0]
+
+    probe = jnp.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    for noisy, want_mean, want_std in ((False, [-1.0, 0.0, 1.0, 1.0], None),
+                                       (True, [-0.5, 0.0, 0.5, 1.0], np.sqrt(0.5))):
+        dist = net.apply(fit(noisy).params, probe)
+        np.testing.assert_allclose(dist.mode()[:, 0], want_mean, atol=0.1)
+        if want_std is not None:
+            np.testing.assert_allclose(np.exp(dist.log_std[:, 0]), want_std, atol=0.08)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from opal_jax.data.dataset import Dataset
-from opal_jax.data.relabel import flat_transitions, relabel, relabel_high_level
+from opal_jax.data.relabel import flat_transitions, label_windows, relabel, relabel_high_level
 from opal_jax.errors import ConfigError
 
 C, GAMMA = 3, 0.9
@@ -125,3 +125,26 @@ def test_bad_arguments():
         relabel(toy_encoder, ds, C, GAMMA, z_mode="median")
     with pytest.raises(ConfigError):
         relabel(toy_encoder, ds, C, GAMMA, z_mode="sample")  # no key
+
+
+def test_label_windows_are_every_full_window_or_a_fixed_subset():
+    ds, eps = make_dataset(False)
+    want = []  # plain loop: every window of c steps inside one episode, terminal or not
+    for ep in eps:
+        for t in range(len(ep["rewards"]) - C + 1):
+            mu, _ = toy_encoder(ep["observations"][t:t + C][None], ep["actions"][t:t + C][None], np.ones((1, C)))
+            want.append((ep["observations"][t], np.asarray(mu[0])))
+    s0, z = label_windows(toy_encoder, ds, C, chunk=4)
+    assert len(s0) == len(want) == z.shape[0]
+    for i, (s, mu) in enumerate(want):
+        np.testing.assert_allclose(s0[i], s)
+        np.testing.assert_allclose(z[i], mu, rtol=1e-5, atol=1e-6)
+    sub_s0, sub_z = label_windows(toy_encoder, ds, C, num_windows=5, seed=1)
+    again = label_windows(toy_encoder, ds, C, num_windows=5, seed=1)
+    assert len(sub_s0) == 5
+    np.testing.assert_array_equal(sub_z, again[1])
+    rows = [int(np.flatnonzero(np.all(s0 == s, axis=1))[0]) for s in sub_s0]
+    assert len(set(rows)) == 5  # drawn without replacement, each with its own label
+    np.testing.assert_allclose(sub_z, z[rows], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError):
+        label_windows(toy_encoder, ds, C, num_windows=-1)

@@ -79,6 +79,9 @@ def test_bad_config():
         imitation.parse_seeds("0,a")
     with pytest.raises(ConfigError, match="tag-suffix"):
         imitation.ImitationConfig(tag_suffix="a/b")
+    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows"):
+        with pytest.raises(ConfigError, match=flag.replace("_", "-")):
+            imitation.ImitationConfig(**{flag: -1})
 
 
 def test_tag_suffix_names_the_results():
@@ -111,7 +114,8 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--dataset", path,
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
-            "--pretrain-bc-steps", "20", "--batch-size", "32", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--pretrain-bc-steps", "20", "--batch-size", "32",
+            "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress"]
     assert imitation.main(argv) == 0
     for method in ("bc_opal", "bc_pretrained"):
@@ -120,3 +124,5 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
         assert len(res["final_success"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success"])
         assert (out / "pointmaze-umaze-diverse" / f"il_{method}_tiny_heatmap.png").stat().st_size > 0
     assert (tmp_path / "prim" / "config.json").exists()
+    res = json.loads((out / "pointmaze-umaze-diverse" / "il_bc_opal_tiny.json").read_text())
+    assert res["task_pretrain_windows"] == 40 and res["config"]["obs_noise"] == 0.1
