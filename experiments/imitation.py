@@ -421,6 +421,10 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """Evaluation episodes per seed (D4RL: 100)."""
     eval_horizon: int | None = None
     """Evaluation episode length; None: the env's (700 umaze, 1000 medium/large)."""
+    eval_sampled: bool = False
+    """Also evaluate the stochastic policy (z, or for the BC baselines the action, sampled from
+    the fitted Gaussian) on the same episodes: `final_success_sampled` next to `final_success`
+    (the mode), and a `<tag>_sampled_heatmap.png`."""
     out: str = "results"
     """Results root: <out>/<env>/il_<method><tag_suffix>.json."""
     tag_suffix: str = ""
@@ -444,12 +448,17 @@ class ImitationConfig(DataAndPrimitivesConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _bc_policy(net):
+def _bc_policy(net, sampled: bool = False):
     # cached per network, so every BC method's evaluation reuses one compiled rollout
     def policy(params, obs, key):
-        return jnp.clip(net.apply(params, obs).mode(), -1.0, 1.0)
+        dist = net.apply(params, obs)
+        return jnp.clip(dist.sample(key) if sampled else dist.mode(), -1.0, 1.0)
 
     return policy
+
+
+def _sampled_note(evals: dict) -> str:
+    return f", sampled {evals['final_success_sampled']}" if "final_success_sampled" in evals else ""
 
 
 def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
@@ -482,13 +491,23 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                                                    cfg.progress)
         return dataset_cache["ds"]
 
-    def evaluate_all(tag, policy, stacked_params, init_carry=None):
-        """Success rate per seed; the episodes' visitation heatmap goes to <out>/<env>/<tag>_heatmap.png."""
-        rates, xy, steps = make_seed_evaluator(env, policy, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
-                                               init_carry=init_carry, with_xy=True)(stacked_params)
-        title = f"{env_id} {tag}: {100 * np.mean(rates):.1f} +- {100 * np.std(rates):.1f}%"
-        plot_visitation(os.path.join(cfg.out, env_id, f"{tag}_heatmap.png"), spec.maze, xy, steps, title)
-        return rates
+    def evaluate_all(tag, policy_of, stacked_params, init_carry=None):
+        """{'final_success': rate per seed of policy_of(False) (the mode)[, 'final_success_sampled':
+        of policy_of(True), with --eval-sampled]}; each evaluation's visitation heatmap goes to
+        <out>/<env>/<tag>[_sampled]_heatmap.png."""
+        out = {}
+        for sampled in (False, True) if cfg.eval_sampled else (False,):
+            name = tag + ("_sampled" if sampled else "")
+            rates, xy, steps = make_seed_evaluator(env, policy_of(sampled), seeds, cfg.eval_episodes,
+                                                   horizon=cfg.eval_horizon, init_carry=init_carry,
+                                                   with_xy=True)(stacked_params)
+            title = f"{env_id} {name}: {100 * np.mean(rates):.1f} +- {100 * np.std(rates):.1f}%"
+            plot_visitation(os.path.join(cfg.out, env_id, f"{name}_heatmap.png"), spec.maze, xy, steps, title)
+            if sampled:
+                out.update(final_success_sampled=rates, final_success_sampled_mean=float(np.mean(rates)))
+            else:
+                out["final_success"] = rates
+        return out
 
     def log_every(n):
         return max(1, min(500, n))
@@ -531,19 +550,24 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             state = jax.vmap(lambda t: bc_opal_state(prim, bc.init_params(t.params, cfg.lr), cfg.decoder_lr))(pre)
         res = train(init_fn, step_fn, data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                           progress=cfg.progress, desc="bc_opal"), seeds, state=state)
-        task_fn = lambda p, obs, k: net.apply(p, obs).mode()
         # the policy's primitive params are the (per-seed) fine-tuned decoder; the rest of prim is shared
         decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
-        hp = hierarchical_policy(task_fn, decode_fn, c)
+
+        def policy_of(sampled):
+            dist = lambda p, obs: net.apply(p, obs)
+            task_fn = (lambda p, obs, k: dist(p, obs).sample(k)) if sampled else (lambda p, obs, k: dist(p, obs).mode())
+            return hierarchical_policy(task_fn, decode_fn, c)
+
         tag = result_tag("bc_opal", cfg.tag_suffix)
-        rates = evaluate_all(tag, hp, HierarchicalParams(res.state.task.params, res.state.decoder),
-                             init_carry=hp.init(prim.latent_dim))
+        evals = evaluate_all(tag, policy_of, HierarchicalParams(res.state.task.params, res.state.decoder),
+                             init_carry=policy_of(False).init(prim.latent_dim))
+        rates = evals["final_success"]
         written["bc_opal"] = write_results(cfg.out, env_id, tag, {
-            **common, "method": "bc_opal", "final_success": rates, "num_windows": int(z.shape[0]),
+            **common, "method": "bc_opal", **evals, "num_windows": int(z.shape[0]),
             "task_pretrain_windows": pretrained_on,
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
             "wall_clock_s": time.time() - t0})
-        print(f"[imitation] bc_opal success per seed {rates}")
+        print(f"[imitation] bc_opal success per seed {rates}" + _sampled_note(evals))
 
     for method in ("bc_pretrained", "bc"):
         if method not in methods:
@@ -563,11 +587,12 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
                                                                progress=cfg.progress, desc=method), seeds, state=state)
         tag = result_tag(method, cfg.tag_suffix)
-        rates = evaluate_all(tag, _bc_policy(net), res.state.params)
+        evals = evaluate_all(tag, functools.partial(_bc_policy, net), res.state.params)
+        rates = evals["final_success"]
         written[method] = write_results(cfg.out, env_id, tag, {
-            **common, "method": method, "final_success": rates,
+            **common, "method": method, **evals,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
-        print(f"[imitation] {method} success per seed {rates}")
+        print(f"[imitation] {method} success per seed {rates}" + _sampled_note(evals))
     print(f"[imitation] done in {time.time() - t_start:.0f}s: {written}")
     return written
 

@@ -115,7 +115,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32",
-            "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress"]
     assert imitation.main(argv) == 0
     for method in ("bc_opal", "bc_pretrained"):
@@ -126,3 +126,8 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
     assert (tmp_path / "prim" / "config.json").exists()
     res = json.loads((out / "pointmaze-umaze-diverse" / "il_bc_opal_tiny.json").read_text())
     assert res["task_pretrain_windows"] == 40 and res["config"]["obs_noise"] == 0.1
+    for method in ("bc_opal", "bc_pretrained"):  # --eval-sampled: the stochastic policy too, same episodes
+        res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}_tiny.json").read_text())
+        assert len(res["final_success_sampled"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success_sampled"])
+        assert res["final_success_sampled_mean"] == pytest.approx(np.mean(res["final_success_sampled"]))
+        assert (out / "pointmaze-umaze-diverse" / f"il_{method}_tiny_sampled_heatmap.png").stat().st_size > 0
