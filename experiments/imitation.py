@@ -75,28 +75,34 @@ def device_name() -> str:
 
 
 def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, horizon: int | None = None,
-                        init_carry=None, key_offset: int = 1_000_003, with_xy: bool = False):
+                        init_carry=None, key_offset: int = 1_000_003, details: bool = False):
     """-> fn(stacked_params) -> success rate per seed: every seed's episodes in one vmapped jit
     (envs/eval.py's evaluator; seed s always sees the same episodes, key_offset + s).
-    `with_xy`: fn returns (rates, xy (seeds, episodes, T+1, 2), steps (seeds, episodes)), the
-    input of `envs.plots.plot_visitation`."""
+    `details`: fn returns {'success': those rates, 'xy' (seeds, episodes, T+1, 2), 'steps'
+    (seeds, episodes)} (the input of `envs.plots.plot_visitation`) and, for the ant, 'flipped':
+    the fraction of each seed's episodes that ended with the ant on its back."""
     from opal_jax.envs import eval as E
 
     run = E.make_evaluator(env, policy, num_episodes, horizon=horizon, init_carry=init_carry,
-                           num_trajectories=num_episodes if with_xy else 1)
+                           num_trajectories=num_episodes if details else 1)
     keys = jnp.stack([jax.random.PRNGKey(key_offset + s) for s in seeds])
 
     def one(params, key):
         out = run(params, key)
-        return (out["success"], out["xy"], out["steps"]) if with_xy else out["success"]
+        return out if details else out["success"]
 
     vrun = jax.jit(jax.vmap(one))
 
     def evaluate(stacked_params):
         out = jax.device_get(vrun(stacked_params, keys))
-        success = np.asarray(out[0] if with_xy else out) > 0
+        success = np.asarray(out["success"] if details else out) > 0
         rates = [float(x) for x in success.mean(axis=1)]
-        return (rates, np.asarray(out[1]), np.asarray(out[2])) if with_xy else rates
+        if not details:
+            return rates
+        res = {"success": rates, "xy": np.asarray(out["xy"]), "steps": np.asarray(out["steps"])}
+        if "flipped" in out:
+            res["flipped"] = [float(x) for x in np.asarray(out["flipped"]).mean(axis=1)]
+        return res
 
     return evaluate
 
@@ -421,6 +427,10 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """Evaluation episodes per seed (D4RL: 100)."""
     eval_horizon: int | None = None
     """Evaluation episode length; None: the env's (700 umaze, 1000 medium/large)."""
+    prior_radius: float = 0.0
+    """BC+OPAL: every latent the task policy picks is pulled onto the prior's trust region
+    |(z - mu_rho(s)) / sigma_rho(s)| <= radius (`primitives.project_to_prior`; 0 = off). For
+    dim z = 8, 4 is the prior's own 95 % radius."""
     eval_sampled: bool = False
     """Also evaluate the stochastic policy (z, or for the BC baselines the action, sampled from
     the fitted Gaussian) on the same episodes: `final_success_sampled` next to `final_success`
@@ -442,7 +452,7 @@ class ImitationConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
-        for name in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows"):
+        for name in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
@@ -493,20 +503,22 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
 
     def evaluate_all(tag, policy_of, stacked_params, init_carry=None):
         """{'final_success': rate per seed of policy_of(False) (the mode)[, 'final_success_sampled':
-        of policy_of(True), with --eval-sampled]}; each evaluation's visitation heatmap goes to
-        <out>/<env>/<tag>[_sampled]_heatmap.png."""
+        of policy_of(True), with --eval-sampled]} (and, for the ant, 'final_flipped[_sampled]');
+        each evaluation's visitation heatmap goes to <out>/<env>/<tag>[_sampled]_heatmap.png."""
         out = {}
         for sampled in (False, True) if cfg.eval_sampled else (False,):
-            name = tag + ("_sampled" if sampled else "")
-            rates, xy, steps = make_seed_evaluator(env, policy_of(sampled), seeds, cfg.eval_episodes,
-                                                   horizon=cfg.eval_horizon, init_carry=init_carry,
-                                                   with_xy=True)(stacked_params)
+            suffix = "_sampled" if sampled else ""
+            name = tag + suffix
+            ev = make_seed_evaluator(env, policy_of(sampled), seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
+                                     init_carry=init_carry, details=True)(stacked_params)
+            rates, xy, steps = ev["success"], ev["xy"], ev["steps"]
             title = f"{env_id} {name}: {100 * np.mean(rates):.1f} +- {100 * np.std(rates):.1f}%"
             plot_visitation(os.path.join(cfg.out, env_id, f"{name}_heatmap.png"), spec.maze, xy, steps, title)
+            out["final_success" + suffix] = rates
             if sampled:
-                out.update(final_success_sampled=rates, final_success_sampled_mean=float(np.mean(rates)))
-            else:
-                out["final_success"] = rates
+                out["final_success_sampled_mean"] = float(np.mean(rates))
+            if "flipped" in ev:  # the ant: the fraction of episodes that ended on its back
+                out["final_flipped" + suffix] = ev["flipped"]
         return out
 
     def log_every(n):
@@ -554,8 +566,11 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
 
         def policy_of(sampled):
-            dist = lambda p, obs: net.apply(p, obs)
-            task_fn = (lambda p, obs, k: dist(p, obs).sample(k)) if sampled else (lambda p, obs, k: dist(p, obs).mode())
+            def task_fn(p, obs, k):
+                dist = net.apply(p, obs)
+                zz = dist.sample(k) if sampled else dist.mode()
+                return P.project_to_prior(prim, obs, zz, cfg.prior_radius) if cfg.prior_radius > 0 else zz
+
             return hierarchical_policy(task_fn, decode_fn, c)
 
         tag = result_tag("bc_opal", cfg.tag_suffix)

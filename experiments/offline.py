@@ -584,6 +584,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     steps_eval = curves["step"]
     final = eval_log[max(eval_log)]
     final_success = [float(np.mean(final["success"][i])) for i in range(n)]
+    # the ant: the fraction of each seed's final episodes that ended with the ant on its back
+    flipped = {"final_flipped": [float(np.mean(final["flipped"][i])) for i in range(n)]} if "flipped" in final else {}
     wall = time.time() - t_start
 
     results_dir = os.path.join(cfg.results_dir, spec.dataset_name)
@@ -596,7 +598,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                         else None for i in range(n)]
     payload = {
         "env": spec.dataset_name, "method": cfg.method, "tag": tag, "seeds": seeds,
-        "final_success": final_success,
+        "final_success": final_success, **flipped,
         "updates_done": int(res.steps_done), "stopped_by_time_limit": bool(res.steps_done < int(cfg.num_updates)),
         "final_success_mean": float(np.mean(final_success)), "final_success_std": float(np.std(final_success)),
         "mean_steps_to_success": steps_to_success,

@@ -237,9 +237,9 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         if method == "sac_opal":
             pol = _latent_policy(sac_cfg, prim.c, deterministic)
             return make_seed_evaluator(eval_env, pol, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
-                                       init_carry=pol.init(prim.latent_dim), key_offset=2_000_003)
+                                       init_carry=pol.init(prim.latent_dim), key_offset=2_000_003, details=True)
         return make_seed_evaluator(eval_env, _flat_policy(sac_cfg, deterministic), seeds, cfg.eval_episodes,
-                                   horizon=cfg.eval_horizon, key_offset=2_000_003)
+                                   horizon=cfg.eval_horizon, key_offset=2_000_003, details=True)
 
     if method == "sac_opal":
         params_of = lambda actor: HierarchicalParams(actor, jax.tree.map(
@@ -251,9 +251,13 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
 
     def eval_fn(st, step):
         params = params_of(st.sac.actor_params)
-        out = {"success": np.asarray(evaluate(params)), "env_steps": np.asarray(jax.device_get(st.env_steps))}
-        if evaluate_sampled is not None:
-            out["success_sampled"] = np.asarray(evaluate_sampled(params))
+        out = {"env_steps": np.asarray(jax.device_get(st.env_steps))}
+        for suffix, fn in (("", evaluate), ("_sampled", evaluate_sampled)):
+            if fn is not None:
+                ev = fn(params)
+                out["success" + suffix] = np.asarray(ev["success"])
+                if "flipped" in ev:  # the ant: the fraction of episodes that ended on its back
+                    out["flipped" + suffix] = np.asarray(ev["flipped"])
         return out
 
     log_every = min(cfg.log_every, iterations)
@@ -277,6 +281,8 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         curve_sampled = per_seed("eval/success_sampled")
         sampled = {"final_success_sampled": [c[-1] for c in curve_sampled],
                    "final_success_sampled_mean": float(np.mean([c[-1] for c in curve_sampled]))}
+    flipped = {f"final_flipped{s}": [c[-1] for c in per_seed(f"eval/flipped{s}")]
+               for s in ("", "_sampled") if rows and f"eval/flipped{s}" in rows[0]}
     train_rows = [r for r in res.history if "critic_loss" in r]
     return {
         "method": method, "reward": cfg.reward, "seeds": seeds,
@@ -286,7 +292,7 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         "curves": {"step": np.mean(np.asarray(curve_steps, float), axis=0).tolist(), "x": "env_steps",
                    "env_steps": curve_steps, "success": curve_success, "loop_step": steps,
                    **({"success_sampled": curve_sampled} if cfg.eval_sampled else {})},
-        **sampled,
+        **sampled, **flipped,
         "eval_episodes": cfg.eval_episodes,
         "train_curves": {k: [[r[k] for r in train_rows if r["run"] == i] for i in range(len(seeds))]
                          for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior")

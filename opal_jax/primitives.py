@@ -150,6 +150,18 @@ def sample_prior(prim: Primitives, s0, key: jax.Array):
     return prior_distribution(prim, s0).sample(key)
 
 
+def project_to_prior(prim: Primitives, s0, z, radius: float):
+    """z pulled onto the prior's trust region {z : |(z - mu(s0)) / sigma(s0)| <= radius}, mu and
+    sigma those of rho(z | s0): a z inside is returned unchanged, one outside is moved along the
+    line to mu onto the boundary. Keeps a task policy's latents where the primitives have data
+    (off the demos, a BC task policy extrapolates to latents the prior deems unlikely)."""
+    mu, log_std = prior(prim, s0)
+    u = (z - mu) / jnp.exp(log_std)
+    norm = jnp.linalg.norm(u, axis=-1, keepdims=True)
+    scale = jnp.minimum(1.0, radius / jnp.maximum(norm, 1e-12))
+    return mu + scale * (z - mu)
+
+
 def with_decoder_params(prim: Primitives, decoder_params: Any) -> Primitives:
     """A copy whose primitive policy is replaced (after latent-conditioned BC fine-tuning)."""
     return prim.replace(params={**prim.params, "decoder": decoder_params})

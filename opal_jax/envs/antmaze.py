@@ -192,6 +192,12 @@ def body_state(obs: jax.Array) -> jax.Array:
     return obs[..., 2:]
 
 
+def upside_down(obs: jax.Array) -> jax.Array:
+    """True where the torso's z axis points down (the ant lies on its back, from which it
+    cannot get up): 1 - 2 (q_x^2 + q_y^2) < 0 for the torso quaternion (w, x, y, z) = obs[3:7]."""
+    return 1.0 - 2.0 * (obs[..., 4] ** 2 + obs[..., 5] ** 2) < 0.0
+
+
 def reached(xy: jax.Array, goal: jax.Array) -> jax.Array:
     """D4RL's success test: torso xy within 0.5 of the goal."""
     return jnp.linalg.norm(xy - goal, axis=-1) <= SUCCESS_RADIUS
@@ -238,3 +244,7 @@ class AntMaze(MazeEnv):
 
     def get_xy(self, data):
         return data.qpos[:2]
+
+    def upside_down(self, obs):
+        """Per observation: is the ant on its back? (`eval.make_evaluator` reports it at the end.)"""
+        return upside_down(obs)

@@ -33,7 +33,9 @@ def make_evaluator(env, policy_fn: Callable, num_episodes: int = 100, *, horizon
 
     Output: `success (E,)` float (1 if `metrics['success']` was ever 1), `steps (E,)` int32
     (steps until done, = horizon when never done), `final_distance (E,)`, `return (E,)`, `goal (E, 2)`, `xy (K, T+1, 2)` the first K
-    episodes' xy (frozen after done), with E = num_episodes, K = num_trajectories, T = horizon.
+    episodes' xy (frozen after done), with E = num_episodes, K = num_trajectories, T = horizon;
+    for envs with an `upside_down(obs)` test (the ant) also `flipped (E,)`: 1 where the episode
+    ended with the body on its back (a failure mode the success rate alone does not show).
     """
     if num_episodes < 1:
         raise ConfigError(f"num_episodes={num_episodes} must be >= 1")
@@ -76,9 +78,12 @@ def make_evaluator(env, policy_fn: Callable, num_episodes: int = 100, *, horizon
         c0 = (state, carry, state.done, jnp.zeros((), jnp.int32), zero, zero)
         (state, _, done, steps, ret, succeeded), xy = jax.lax.scan(step, c0, jax.random.split(k_run, horizon))
         xy = jnp.concatenate([xy0[None], xy])
-        return {"success": succeeded, "steps": steps,
-                "final_distance": state.metrics["distance"], "return": ret,
-                "goal": state.info["goal"], "xy": xy}
+        out = {"success": succeeded, "steps": steps,
+               "final_distance": state.metrics["distance"], "return": ret,
+               "goal": state.info["goal"], "xy": xy}
+        if hasattr(env, "upside_down"):
+            out["flipped"] = env.upside_down(state.obs).astype(jnp.float32)
+        return out
 
     def run(params, key):
         out = jax.vmap(one_episode, in_axes=(None, 0))(params, jax.random.split(key, num_episodes))

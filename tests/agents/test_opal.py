@@ -188,3 +188,18 @@ def test_resume_equals_uninterrupted_run(tmp_path, sweep):
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)),
                  second.state.params, sweep.state.params)
     assert int(second.state.step[0]) == 20
+
+
+def test_project_to_prior_keeps_inner_latents_and_moves_outer_ones_onto_the_boundary():
+    from opal_jax import primitives as P
+
+    cfg = opal.OPALConfig(obs_dim=3, act_dim=2, c=4, latent_dim=2, hidden=8, gru_layers=1)
+    prim = P.Primitives(opal.init(jax.random.PRNGKey(0), cfg).params, cfg)
+    s = jnp.array([[0.1, -0.2, 0.3], [1.0, 0.5, -1.0]])
+    mu, log_std = P.prior(prim, s)
+    sd = jnp.exp(log_std)
+    inside = mu + sd * jnp.array([[0.6, 0.0], [-1.2, 1.2]])  # radii 0.6, 1.7 < 2
+    np.testing.assert_allclose(P.project_to_prior(prim, s, inside, 2.0), inside, rtol=1e-6)
+    outside = mu + sd * jnp.array([[6.0, -8.0], [0.0, 3.0]])  # radii 10 and 3 -> 2
+    np.testing.assert_allclose(P.project_to_prior(prim, s, outside, 2.0),
+                               mu + sd * jnp.array([[1.2, -1.6], [0.0, 2.0]]), rtol=1e-5, atol=1e-6)

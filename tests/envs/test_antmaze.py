@@ -124,6 +124,17 @@ def test_bad_physics_config():
 
 
 @pytest.mark.timeout(600)
+def test_upside_down_reads_the_torso_quaternion(env, jitted):
+    obs = np.zeros((4, 29), np.float32)
+    half = lambda deg: np.deg2rad(deg) / 2
+    for i, deg in enumerate((0, 80, 100, 180)):  # rolled about x: the body's z axis has z = cos(deg)
+        obs[i, 3:5] = np.cos(half(deg)), np.sin(half(deg))
+    np.testing.assert_array_equal(np.asarray(antmaze.upside_down(obs)), [False, False, True, True])
+    obs[:, 5], obs[:, 4] = obs[:, 4].copy(), 0.0  # the same rolls about y
+    np.testing.assert_array_equal(np.asarray(env.upside_down(obs)), [False, False, True, True])
+    assert not bool(env.upside_down(jitted[0](jax.random.PRNGKey(0)).obs))  # reset: upright
+
+
 def test_observation_layout_and_eval_protocol(env, jitted):
     reset, reset_to, step = jitted
     assert env.observation_size == 29 and env.action_size == 8 and env.horizon == 700

@@ -60,6 +60,22 @@ def test_scripted_success_and_freezing():
     np.testing.assert_allclose(out["final_distance"], 1.0)
 
 
+class TippingSlide(Slide):
+    """Slide with an `upside_down` test, like the ant's: 'on its back' where x < 0."""
+
+    def upside_down(self, obs):
+        return obs[..., 0] < 0
+
+
+def test_flipped_is_reported_for_envs_that_can_turn_over():
+    assert "flipped" not in jax.jit(make_evaluator(Slide(), lambda p, o, k: jnp.array([p]), 2))(1.0, jax.random.PRNGKey(0))
+    run = jax.jit(make_evaluator(TippingSlide(), lambda p, obs, key: jnp.array([p]), 3))
+    np.testing.assert_array_equal(run(1.0, jax.random.PRNGKey(0))["flipped"], 0)  # succeeds at x = 0.5
+    out = run(-1.0, jax.random.PRNGKey(0))  # slides back to x = -2: every episode ends 'flipped'
+    np.testing.assert_array_equal(out["flipped"], 1)
+    np.testing.assert_array_equal(out["success"], 0)
+
+
 def test_stateful_policy_carry():
     """A carry-driven policy (like the hierarchical one): wait 3 steps, then push."""
     env = Slide()

@@ -15,14 +15,16 @@ from opal_jax.data import Dataset
 from opal_jax.errors import ConfigError
 
 
-def test_seed_evaluator_with_xy_returns_the_same_rates_and_each_episodes_path():
+def test_seed_evaluator_details_return_the_same_rates_and_each_episodes_path():
     env = imitation.cached_env("pointmaze-umaze")
     # action (+1, 0) for seed 0's params, (0, 0) for seed 1's: only seed 0 moves
     policy = lambda p, obs, key: jnp.stack([p, 0.0 * p])
     params = jnp.asarray([1.0, 0.0])
     rates = imitation.make_seed_evaluator(env, policy, [0, 1], 3, horizon=20)(params)
-    rates_xy, xy, steps = imitation.make_seed_evaluator(env, policy, [0, 1], 3, horizon=20, with_xy=True)(params)
-    assert rates_xy == rates
+    ev = imitation.make_seed_evaluator(env, policy, [0, 1], 3, horizon=20, details=True)(params)
+    xy, steps = ev["xy"], ev["steps"]
+    assert ev["success"] == rates
+    assert "flipped" not in ev  # the ball cannot turn over
     assert xy.shape == (2, 3, 21, 2) and steps.shape == (2, 3)
     assert np.all(steps == 20)  # nobody reaches the goal, so every episode lasts the horizon
     start = np.asarray(env.maze.reset_xy)
@@ -79,7 +81,7 @@ def test_bad_config():
         imitation.parse_seeds("0,a")
     with pytest.raises(ConfigError, match="tag-suffix"):
         imitation.ImitationConfig(tag_suffix="a/b")
-    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows"):
+    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius"):
         with pytest.raises(ConfigError, match=flag.replace("_", "-")):
             imitation.ImitationConfig(**{flag: -1})
 
@@ -115,7 +117,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32",
-            "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress"]
     assert imitation.main(argv) == 0
     for method in ("bc_opal", "bc_pretrained"):
