@@ -16,6 +16,12 @@ the recording), and the recorded displacement ||recorded xy_c - xy_0|| (the erro
 that stays put). Also the open-loop action error of the posterior latent along the recorded
 states (RMSE per action dimension).
 
+With `--prior-episodes N` it also plays N whole evaluation episodes with no task policy: z from
+the prior rho(z | s) every c steps (its mean, and a sample), the primitive policy's mode in
+between (`prior_episodes`). It reports their success rates and, for the ant, the fraction that
+end with the ant on its back. The data's episodes rarely flip, so a high rate means primitives
+that are unstable over whole episodes, whatever picks z.
+
 `python -m opal_jax primitives check --primitives DIR --dataset FILE --env NAME` prints the
 summary (medians and means) and writes it as JSON with `--out`.
 """
@@ -127,6 +133,30 @@ def summarize(per_window: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
+def prior_episodes(prim: P.Primitives, env, num_episodes: int, seed: int = 0,
+                   horizon: int | None = None) -> dict[str, float]:
+    """Whole episodes of `env` (its reset, goal and horizon) driven by the prior alone: every c
+    steps z = rho's mean ('mean') or a sample ('sample'). -> {'prior_<mode>_success'} and, for
+    envs with `upside_down` (the ant), {'prior_<mode>_flipped'}: fractions of the episodes."""
+    from opal_jax.envs import eval as E
+    from opal_jax.envs.hierarchical import HierarchicalParams, hierarchical_policy
+
+    if num_episodes < 1:
+        raise ConfigError(f"prior episodes: num_episodes={num_episodes} must be >= 1")
+    tasks = {"mean": lambda p, o, k: P.prior(p, o)[0], "sample": lambda p, o, k: P.sample_prior(p, o, k)}
+    out: dict[str, float] = {"prior_episodes": int(num_episodes)}
+    for mode, task in tasks.items():
+        policy = hierarchical_policy(task, lambda p, o, z, k: P.decode(p, o, z), prim.c)
+        run = jax.jit(E.make_evaluator(env, policy, num_episodes, horizon=horizon,
+                                       init_carry=policy.init(prim.latent_dim), num_trajectories=1))
+        # prim is an argument (not a constant folded into the program)
+        res = jax.device_get(run(HierarchicalParams(prim, prim), jax.random.PRNGKey(seed)))
+        out[f"prior_{mode}_success"] = float(np.mean(np.asarray(res["success"]) > 0))
+        if "flipped" in res:
+            out[f"prior_{mode}_flipped"] = float(np.mean(res["flipped"]))
+    return out
+
+
 def check(prim: P.Primitives, dataset, env, num_windows: int = 1024,
           val_fraction: float = PretrainConfig.val_fraction, split_seed: int = PretrainConfig.split_seed,
           xy_dims=(0, 1)) -> dict[str, float]:
@@ -143,16 +173,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--val-fraction", type=float, default=PretrainConfig.val_fraction,
                         help="pretraining's held-out fraction")
     parser.add_argument("--split-seed", type=int, default=PretrainConfig.split_seed, help="pretraining's split seed")
+    parser.add_argument("--prior-episodes", type=int, default=0,
+                        help="also play this many whole evaluation episodes with z from the prior (0: none)")
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.num_windows < 1:
         raise ConfigError(f"--num-windows {args.num_windows} must be >= 1")
+    if args.prior_episodes < 0:
+        raise ConfigError(f"--prior-episodes {args.prior_episodes} must be >= 0")
     from opal_jax.data.loaders import load_dataset
     from opal_jax.envs.registry import make_env
 
     prim = P.Primitives.load(args.primitives)
     env = make_env(args.env, terminate_on_success=False)
     summary = check(prim, load_dataset(args.dataset), env, args.num_windows, args.val_fraction, args.split_seed)
+    if args.prior_episodes:
+        summary.update(prior_episodes(prim, make_env(args.env), args.prior_episodes))
     summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env)
     text = json.dumps(summary, indent=1)
     print(text)
