@@ -318,10 +318,19 @@ class OnlineState:
     episode_return: jax.Array
     """Per env: undiscounted return of the running episode."""
     recent_return: jax.Array
-    """Moving average of finished episodes' returns (0 until the first finishes)."""
+    """Decayed sum (factor RECENT_DECAY per step) of finished episodes' returns."""
     recent_success: jax.Array
-    """Moving average of finished episodes' success (metrics['success'] at the last step)."""
+    """Decayed sum of finished episodes' success (metrics['success'] at their last step)."""
+    recent_episodes: jax.Array
+    """Decayed count of finished episodes: the metrics 'return' and 'success' are the two sums
+    over it, an average over the recent episodes that weighs each episode once. (An average
+    over steps would weigh a step with one quick success like a step with a thousand
+    synchronised time-outs, and report near 100 % for a policy that rarely succeeds.)"""
     episodes: jax.Array
+
+
+RECENT_DECAY = 0.99
+"""Per-step decay of the training-episode statistics (~100 steps of finished episodes)."""
 
 
 def _where_rows(cond: jax.Array, x: Any, y: Any) -> Any:
@@ -377,7 +386,7 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
         zero = jnp.zeros((), jnp.float32)
         return OnlineState(sac=sac, buffer=buffer_init(example, cfg.buffer_size), env_state=env_state,
                            env_steps=zero, transitions=zero, episode_return=jnp.zeros(n),
-                           recent_return=zero, recent_success=zero, episodes=zero)
+                           recent_return=zero, recent_success=zero, recent_episodes=zero, episodes=zero)
 
     def step_fn(state: OnlineState, data: Any, key: jax.Array):
         k_act, k_explore, k_reset, k_upd = jax.random.split(key, 4)
@@ -406,12 +415,10 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
         ep_ret = state.episode_return + nxt.reward
         success = nxt.metrics.get("success", (nxt.reward > 0).astype(jnp.float32))
         n_done = jnp.sum(done)
-        mean_ret = jnp.sum(jnp.where(done, ep_ret, 0.0)) / jnp.maximum(n_done, 1)
-        mean_succ = jnp.sum(jnp.where(done, success, 0.0)) / jnp.maximum(n_done, 1)
-        # First finished episodes set the average outright, later ones move it by 5%.
-        w = jnp.where(n_done > 0, jnp.where(state.episodes > 0, 0.05, 1.0), 0.0)
-        recent_return = (1 - w) * state.recent_return + w * mean_ret
-        recent_success = (1 - w) * state.recent_success + w * mean_succ
+        recent_return = RECENT_DECAY * state.recent_return + jnp.sum(jnp.where(done, ep_ret, 0.0))
+        recent_success = RECENT_DECAY * state.recent_success + jnp.sum(jnp.where(done, success, 0.0))
+        recent_episodes = RECENT_DECAY * state.recent_episodes + n_done
+        per_episode = 1.0 / jnp.maximum(recent_episodes, 1e-6)  # 0 / tiny = 0 before any finishes
 
         prior_fn = prior_fn_of(data) if prior_fn_of is not None else None
 
@@ -429,9 +436,10 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
             sac=sac, buffer=buffer, env_state=env_state,
             env_steps=state.env_steps + jnp.sum(k_steps).astype(jnp.float32),
             transitions=state.transitions + n, episode_return=jnp.where(done, 0.0, ep_ret),
-            recent_return=recent_return, recent_success=recent_success, episodes=state.episodes + n_done)
-        metrics = {**m, "env_steps": new_state.env_steps, "return": recent_return,
-                   "success": recent_success, "reward": jnp.mean(nxt.reward)}
+            recent_return=recent_return, recent_success=recent_success, recent_episodes=recent_episodes,
+            episodes=state.episodes + n_done)
+        metrics = {**m, "env_steps": new_state.env_steps, "return": recent_return * per_episode,
+                   "success": recent_success * per_episode, "reward": jnp.mean(nxt.reward)}
         return new_state, metrics
 
     return init_fn, step_fn

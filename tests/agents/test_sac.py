@@ -123,6 +123,27 @@ class PointToOrigin:
                          info={"t": t, "truncation": done})
 
 
+class Lottery:
+    """Each episode is a win (2 %: success at its first step) or runs to a 10-step time-out
+    (success 0), whatever the action. Per episode the success rate is 2 %. The time-outs of
+    envs started together stay in step (as antmaze's do when success is rare), so most steps
+    finish only wins: an average over steps would read near 100 %."""
+
+    action_size = 1
+    observation_size = 1
+
+    def reset(self, key):
+        win = (jax.random.uniform(key) < 0.02).astype(jnp.float32)
+        return S(win, jnp.zeros(1), jnp.zeros(()), jnp.zeros(()), {"success": jnp.zeros(())},
+                 {"t": jnp.zeros(()), "truncation": jnp.zeros(())})
+
+    def step(self, s, a):
+        t = s.info["t"] + 1
+        done = jnp.maximum(s.data, (t >= 10).astype(jnp.float32))
+        return s.replace(reward=s.data, done=done, metrics={"success": s.data},
+                         info={"t": t, "truncation": done * (1.0 - s.data)})
+
+
 def run_online(env, steps, cfg, online, hp=None, seed=0):
     init_fn, step_fn = sac.make_online_fns(env, cfg, online, hparams=hp)
 
@@ -164,3 +185,12 @@ def test_sac_solves_point_to_origin_with_bootstrapping():
     # moving average here still includes the actor's exploration noise
     assert float(m["return"][-1]) > -2.0, float(m["return"][-1])
     assert float(state.episodes) > 0
+
+
+def test_training_success_is_a_per_episode_rate():
+    cfg = sac.SACConfig(obs_dim=1, action_dim=1, actor_hidden=(4,), critic_hidden=(4,), batch_size=8)
+    online = sac.OnlineConfig(num_envs=256, buffer_size=256, learning_starts=10**9, updates_per_step=1)
+    _, m = run_online(Lottery(), 405, cfg, online)  # 405: between two synchronised time-outs
+    # ~2 500 episodes in the ~100 steps the statistic covers: the rate's std is ~0.003
+    assert abs(float(m["success"][-1]) - 0.02) < 0.012, float(m["success"][-1])
+    assert abs(float(m["return"][-1]) - 0.02) < 0.012  # reward 1 only on a win
