@@ -108,17 +108,14 @@ def test_held_out_windows_use_pretraining_split_and_need_physics_state():
         fidelity.held_out_windows(no_state, C, 8)
 
 
-def test_prior_episodes_report_rates_and_flips_only_where_the_body_can_turn_over(setup):
+def test_prior_episodes_report_rates_and_flips(setup):
+    # (that envs without `upside_down` report no flips is eval.make_evaluator's test)
     _, prim, _, _, _ = setup
-    env = make_env("pointmaze-umaze")
-    out = fidelity.prior_episodes(prim, env, 3, horizon=30)
-    assert out["prior_episodes"] == 3
-    assert set(out) == {"prior_episodes", "prior_mean_success", "prior_sample_success"}  # the ball cannot flip
-    assert all(0.0 <= out[k] <= 1.0 for k in ("prior_mean_success", "prior_sample_success"))
-
     tipping = make_env("pointmaze-umaze")  # 'on its back' whenever x < 100: every episode ends flipped
     tipping.upside_down = lambda obs: obs[..., 0] < 100.0
     out = fidelity.prior_episodes(prim, tipping, 3, horizon=30)
+    assert out["prior_episodes"] == 3
+    assert all(0.0 <= out[k] <= 1.0 for k in ("prior_mean_success", "prior_sample_success"))
     assert out["prior_mean_flipped"] == 1.0 and out["prior_sample_flipped"] == 1.0
     with pytest.raises(ConfigError):
-        fidelity.prior_episodes(prim, env, 0)
+        fidelity.prior_episodes(prim, tipping, 0)
