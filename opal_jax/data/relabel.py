@@ -32,7 +32,7 @@ import numpy as np
 from flax import struct
 
 from opal_jax.data.dataset import Dataset
-from opal_jax.data.windows import window_starts
+from opal_jax.data.windows import _check_c, window_starts
 from opal_jax.errors import ConfigError, DatasetError
 
 
@@ -135,8 +135,7 @@ def _discounted(dataset: Dataset, w: _WindowIndex, gamma: float) -> tuple[np.nda
 
 
 def _check(dataset: Dataset, c: int, gamma: float):
-    if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 1:
-        raise ConfigError(f"c must be a positive int, got {c!r}")
+    _check_c(c)
     if not 0.0 < gamma <= 1.0:
         raise ConfigError(f"gamma must be in (0, 1], got {gamma}")
 
@@ -219,7 +218,6 @@ def label_windows(primitives: Any, dataset: Dataset, c: int, num_windows: int = 
     """(s_0, z) for the dataset's full length-c windows (`window_starts`), every one or
     `num_windows` of them drawn without replacement (numpy seed `seed`): (state, latent) pairs
     to fit a task policy pi(z | s) by BC on the undirected data (imitation's task pretraining)."""
-    _check(dataset, c, 0.99)
     if num_windows < 0:
         raise ConfigError(f"num_windows must be >= 0, got {num_windows}")
     starts = window_starts(dataset, c)
