@@ -75,16 +75,19 @@ def device_name() -> str:
 
 
 def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, horizon: int | None = None,
-                        init_carry=None, key_offset: int = 1_000_003, details: bool = False):
+                        init_carry=None, key_offset: int = 1_000_003, details: bool = False,
+                        trajectories: bool = True):
     """-> fn(stacked_params) -> success rate per seed: every seed's episodes in one vmapped jit
     (envs/eval.py's evaluator; seed s always sees the same episodes, key_offset + s).
     `details`: fn returns {'success': those rates, 'xy' (seeds, episodes, T+1, 2), 'steps'
     (seeds, episodes)} (the input of `envs.plots.plot_visitation`) and, for the ant, 'flipped':
-    the fraction of each seed's episodes that ended with the ant on its back."""
+    the fraction of each seed's episodes that ended with the ant on its back.
+    `trajectories=False` keeps only the first episode's xy (for callers that read the rates and
+    `flipped` alone: the paths of every episode are not copied to the host)."""
     from opal_jax.envs import eval as E
 
     run = E.make_evaluator(env, policy, num_episodes, horizon=horizon, init_carry=init_carry,
-                           num_trajectories=num_episodes if details else 1)
+                           num_trajectories=num_episodes if details and trajectories else 1)
     keys = jnp.stack([jax.random.PRNGKey(key_offset + s) for s in seeds])
 
     def one(params, key):

@@ -237,9 +237,10 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         if method == "sac_opal":
             pol = _latent_policy(sac_cfg, prim.c, deterministic)
             return make_seed_evaluator(eval_env, pol, seeds, cfg.eval_episodes, horizon=cfg.eval_horizon,
-                                       init_carry=pol.init(prim.latent_dim), key_offset=2_000_003, details=True)
+                                       init_carry=pol.init(prim.latent_dim), key_offset=2_000_003, details=True,
+                                       trajectories=False)
         return make_seed_evaluator(eval_env, _flat_policy(sac_cfg, deterministic), seeds, cfg.eval_episodes,
-                                   horizon=cfg.eval_horizon, key_offset=2_000_003, details=True)
+                                   horizon=cfg.eval_horizon, key_offset=2_000_003, details=True, trajectories=False)
 
     if method == "sac_opal":
         params_of = lambda actor: HierarchicalParams(actor, jax.tree.map(

@@ -31,6 +31,9 @@ def test_seed_evaluator_details_return_the_same_rates_and_each_episodes_path():
     assert np.all(np.linalg.norm(xy[:, :, 0] - start, axis=-1) < 0.5)
     assert np.all(xy[0, :, -1, 0] > xy[0, :, 0, 0] + 0.1)  # seed 0 pushed +x
     np.testing.assert_allclose(xy[1, :, -1], xy[1, :, 0], atol=0.05)  # seed 1 stayed
+    short = imitation.make_seed_evaluator(env, policy, [0, 1], 3, horizon=20, details=True, trajectories=False)(params)
+    assert short["success"] == rates and short["xy"].shape == (2, 1, 21, 2)
+    np.testing.assert_allclose(short["xy"][:, 0], xy[:, 0])  # the same first episode
 
 
 def test_demo_windows_cover_every_offset():
