@@ -118,3 +118,15 @@ def test_sampled_evaluation_is_reported_next_to_the_deterministic_one(tmp_path):
     assert sampled.shape == np.asarray(r["curves"]["success"]).shape == (2, 1)
     assert np.all((sampled >= 0) & (sampled <= 1))
     assert r["final_success_sampled"] == list(sampled[:, -1])
+
+
+def test_plain_sac_runs_from_scratch_without_the_dataset():
+    """The flat SAC baseline starts from random weights: it never asks for the dataset."""
+    def no_dataset():
+        raise AssertionError("plain SAC read the dataset")
+
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6)
+    r = online.run_method(cfg, "sac", [0, 1], dataset_fn=no_dataset)
+    assert r["iterations_done"] == 5 and r["stopped_by_time_limit"]
+    assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]
+    assert len(r["final_success"]) == 2 and np.all(np.isfinite(r["train_curves"]["critic_loss"]))
