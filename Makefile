@@ -18,6 +18,9 @@ ARGS    ?=
 N_DEMOS ?= 10
 REWARD  ?= sparse
 DEVICES ?= 1
+# pytest-xdist workers for `make test`: the tests are mostly single-threaded XLA compiles, so two
+# workers on CI's 2 cores take ~0.7x the wall-clock of one (614 s against 888 s, 2026-12-16)
+TEST_WORKERS ?= 2
 
 .PHONY: help install demo test test-fast lint data expert pretrain offline table imitation online bench clean
 
@@ -42,7 +45,7 @@ demo: $(STAMP)
 	$(RUN) demo $(ARGS)
 
 test: $(STAMP)
-	XLA_FLAGS="--xla_cpu_multi_thread_eigen=false $(XLA_FLAGS)" $(PY) -m pytest -q tests $(ARGS)
+	XLA_FLAGS="--xla_cpu_multi_thread_eigen=false $(XLA_FLAGS)" $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check opal_jax tests experiments benchmarks

@@ -3,7 +3,9 @@
 Several tests compile the same program twice on purpose (a run, then its resume; a CLI call,
 then the same call again); with the cache the second compile is a disk read. The cache lives in
 pytest's session temp dir, so every session (CI's clean clone included) starts empty and no
-test can pass on another session's compiled code.
+test can pass on another session's compiled code. `make test` runs two pytest-xdist workers
+with `--dist loadfile`: each worker has its own cache, and the tests of one file (where such
+pairs live) stay on one worker.
 """
 
 from __future__ import annotations
