@@ -22,7 +22,7 @@ DEVICES ?= 1
 # workers on CI's 2 cores take ~0.7x the wall-clock of one (614 s against 888 s, 2026-12-16)
 TEST_WORKERS ?= 2
 
-.PHONY: help install demo test test-fast lint data expert pretrain offline table imitation online bench clean
+.PHONY: help install demo test lint data expert pretrain offline table imitation online bench clean
 
 help:
 	@echo "make demo      full CPU pipeline on the built-in default (pointmaze umaze)"
