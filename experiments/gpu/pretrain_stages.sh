@@ -5,7 +5,8 @@
 # e.g. "60000:110 130000:130 200000:130". Each stage resumes the same run (runs/gpu/<env>/opal,
 # orbax checkpoints) up to `updates` within `seconds`; then its primitives are copied to
 # $OUT/stages/u<updates reached>/ and checked by `primitives check --prior-episodes 100`
-# (10-step fidelity, and whole episodes driven by the prior alone: success, flipped).
+# (10-step fidelity, and whole episodes driven by the prior alone: success, flipped; PRIOR_EPISODES
+# of them, default 100).
 # PRETRAIN_INIT=DIR starts from saved primitives instead of random weights (a carried-in stage).
 # The medium dataset is regenerated unless data/<env>.hdf5 exists (it stays while the machine
 # is warm, as do the checkpoints: repeating the call with larger stages continues the run).
@@ -29,11 +30,11 @@ for st in $STAGES; do
     --eval-every 10000 --checkpoint-every 10000 --no-plots --no-progress --run-dir "$RUN" \
     >> "runs/gpu/logs/${ENV}_pretrain.log" 2>&1
   done_n=$(python3 -c "import json; print(json.load(open('$RUN/summary.json'))['steps_done'])" 2>/dev/null || echo x)
-  S=$OUT/stages/u$done_n; mkdir -p "$S"
+  S=$OUT/stages/u$done_n; rm -rf "$S"; mkdir -p "$S"
   cp -r "$RUN/primitives/seed_0" "$S/primitives"; cp "$RUN"/*.csv "$RUN/summary.json" "$S/" 2>/dev/null
   echo "stage $n: reached $done_n updates after $(( $(date +%s) - T0 )) s"
   python3 -m opal_jax primitives check --primitives "$S/primitives" --dataset "$DATA" --env "${ENV%-diverse}" \
-    --prior-episodes 100 --out "$S/fidelity_prior.json" > "$S/check.log" 2>&1
+    --prior-episodes "${PRIOR_EPISODES:-100}" --out "$S/fidelity_prior.json" > "$S/check.log" 2>&1
   tail -3 "$S/check.log"; echo "checked after $(( $(date +%s) - T0 )) s"
 done
 cp runs/gpu/logs/*.log "$OUT/"
