@@ -6,7 +6,7 @@
 # orbax checkpoints) up to `updates` within `seconds`; then its primitives are copied to
 # $OUT/stages/u<updates reached>/ and checked by `primitives check --prior-episodes 100`
 # (10-step fidelity, and whole episodes driven by the prior alone: success, flipped; PRIOR_EPISODES
-# of them, default 100).
+# of them, default 100; CHECK=0 skips the checks, to run them on another machine).
 # PRETRAIN_INIT=DIR starts from saved primitives instead of random weights (a carried-in stage).
 # The medium dataset is regenerated unless data/<env>.hdf5 exists (it stays while the machine
 # is warm, as do the checkpoints: repeating the call with larger stages continues the run).
@@ -33,6 +33,7 @@ for st in $STAGES; do
   S=$OUT/stages/u$done_n; rm -rf "$S"; mkdir -p "$S"
   cp -r "$RUN/primitives/seed_0" "$S/primitives"; cp "$RUN"/*.csv "$RUN/summary.json" "$S/" 2>/dev/null
   echo "stage $n: reached $done_n updates after $(( $(date +%s) - T0 )) s"
+  [ "${CHECK:-1}" = 0 ] && continue  # CHECK=0: no device time on the checks (run them elsewhere)
   python3 -m opal_jax primitives check --primitives "$S/primitives" --dataset "$DATA" --env "${ENV%-diverse}" \
     --prior-episodes "${PRIOR_EPISODES:-100}" --out "$S/fidelity_prior.json" > "$S/check.log" 2>&1
   tail -3 "$S/check.log"; echo "checked after $(( $(date +%s) - T0 )) s"
