@@ -131,12 +131,6 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
         return f"{method}_{self.reward}" + (f"_{self.tag}" if self.tag else "")
 
 
-def _primitives_decode(prim, obs, z, key):
-    from opal_jax import primitives as P
-
-    return P.decode(prim, obs, z)  # the primitive policy's mode: exploration comes from pi_psi
-
-
 def build(cfg: OnlineExpConfig, method: str, prim=None):
     """(init_fn, step_fn, data, sac_cfg, iterations, transitions_per_step) for one method."""
     from opal_jax import primitives as P
@@ -151,7 +145,7 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
     hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
                         kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0, reward_scale=cfg.reward_scale)
     if method == "sac_opal":
-        env = LatentActionWrapper(episodic, _primitives_decode, prim.c, cfg.gamma, latent_size=prim.latent_dim)
+        env = LatentActionWrapper(episodic, P.decode_mode, prim.c, cfg.gamma, latent_size=prim.latent_dim)
         sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim, squash=False,
                                 actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
                                 batch_size=cfg.batch_size)
@@ -209,7 +203,9 @@ def _latent_policy(sac_cfg, c, deterministic=True):
     from opal_jax.envs.hierarchical import hierarchical_policy
 
     task = lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=deterministic)
-    return hierarchical_policy(task, _primitives_decode, c)
+    from opal_jax import primitives as P
+
+    return hierarchical_policy(task, P.decode_mode, c)  # the mode: exploration comes from pi_psi
 
 
 def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, dataset_fn=None) -> dict:

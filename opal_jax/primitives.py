@@ -131,6 +131,14 @@ def decode(prim: Primitives, obs, z, key: jax.Array | None = None):
     return _opal.primitive_action(prim.params, prim.config, obs, z, key)
 
 
+def decode_mode(prim: Primitives, obs, z, key: jax.Array | None = None):
+    """The mode of pi(a | s, z) whatever `key`: a `decode_fn(params, obs, z, key)` for
+    envs/hierarchical.py with the whole Primitives as params, for hierarchical policies whose
+    randomness comes from the task policy alone (online SAC+OPAL, prior-driven episodes)."""
+    del key
+    return decode(prim, obs, z)
+
+
 def action_log_prob(prim: Primitives, obs, z, actions):
     """log pi(a | s, z) (e.g. for fine-tuning the decoder with latent-conditioned BC)."""
     return _opal.action_log_prob(prim.params, prim.config, obs, z, actions)

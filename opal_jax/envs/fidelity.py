@@ -146,7 +146,7 @@ def prior_episodes(prim: P.Primitives, env, num_episodes: int, seed: int = 0,
     tasks = {"mean": lambda p, o, k: P.prior(p, o)[0], "sample": lambda p, o, k: P.sample_prior(p, o, k)}
     out: dict[str, float] = {"prior_episodes": int(num_episodes)}
     for mode, task in tasks.items():
-        policy = hierarchical_policy(task, lambda p, o, z, k: P.decode(p, o, z), prim.c)
+        policy = hierarchical_policy(task, P.decode_mode, prim.c)
         run = jax.jit(E.make_evaluator(env, policy, num_episodes, horizon=horizon,
                                        init_carry=policy.init(prim.latent_dim), num_trajectories=1))
         # prim is an argument (not a constant folded into the program)

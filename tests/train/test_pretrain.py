@@ -74,6 +74,10 @@ def test_python_api_and_primitives_functions(tmp_path):
     assert a.shape == (z.shape[0], 2)
     assert np.all(np.asarray(a) >= ds.actions.min(0) - 1e-6) and np.all(np.asarray(a) <= ds.actions.max(0) + 1e-6)
     np.testing.assert_allclose(np.asarray(prim.decode_fn(prim.decoder_params, w.observations[:, 0], z)), np.asarray(a))
+    sampled = P.decode(prim, w.observations[:, 0], z, key=jax.random.key(1))
+    assert not np.allclose(sampled, a)  # a key samples pi(a | s, z) ...
+    mode = P.decode_mode(prim, w.observations[:, 0], z, jax.random.key(1))
+    np.testing.assert_array_equal(np.asarray(mode), np.asarray(a))  # ... decode_mode ignores it
     pm, pls = P.prior(prim, w.observations[:, 0])
     assert pm.shape == z.shape and np.all(np.isfinite(np.asarray(pls)))
     path = prim.save(str(tmp_path / "prim"))
