@@ -2,12 +2,14 @@
 # One device call: OPAL pretraining (paper-size nets, seed 0, batch 256) in stages, with the
 # primitives of every stage kept and checked, to see how primitive quality grows with updates:
 #   bash experiments/gpu/pretrain_stages.sh ENV "updates:seconds ..."
-# e.g. "60000:110 130000:130 200000:130". Each stage resumes the same run (runs/gpu/<env>/opal,
+# e.g. "60000:110 130000:130 200000:130". Each stage resumes the same run (runs/gpu/<env>/<RUN_NAME>,
 # orbax checkpoints) up to `updates` within `seconds`; then its primitives are copied to
-# $OUT/stages/u<updates reached>/ and checked by `primitives check --prior-episodes 100`
+# $OUT/stages/<RUN_NAME>_u<updates reached>/ and checked by `primitives check --prior-episodes 100`
 # (10-step fidelity, and whole episodes driven by the prior alone: success, flipped; PRIOR_EPISODES
 # of them, default 100; CHECK=0 skips the checks, to run them on another machine).
 # PRETRAIN_INIT=DIR starts from saved primitives instead of random weights (a carried-in stage).
+# PRETRAIN_ARGS: more `pretrain` flags, with RUN_NAME (default opal) naming the run and its
+# stages, e.g. RUN_NAME=opal_cut PRETRAIN_ARGS="--cut-flips 20" (train without the flips).
 # The medium dataset is regenerated unless data/<env>.hdf5 exists (it stays while the machine
 # is warm, as do the checkpoints: repeating the call with larger stages continues the run).
 # Run from the repo root on the device machine (the `run` tool, carry=[".whl"]).
@@ -22,15 +24,15 @@ export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
 [ -f "$DATA" ] || python3 -m opal_jax data generate --env "$ENV" --seed 0 --out "$DATA" 2>&1 | tail -3
 echo "data ready after $(( $(date +%s) - T0 )) s"
-RUN=runs/gpu/$ENV/opal
+RUN=runs/gpu/$ENV/${RUN_NAME:-opal}
 for st in $STAGES; do
   n=${st%%:*}; t=${st##*:}
   python3 -m opal_jax pretrain --dataset "$DATA" --seeds 0 --paper --batch-size 256 \
-    ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} --num-updates "$n" --time-limit "$t" --log-every 1000 \
+    ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} ${PRETRAIN_ARGS:-} --num-updates "$n" --time-limit "$t" --log-every 1000 \
     --eval-every 10000 --checkpoint-every 10000 --no-plots --no-progress --run-dir "$RUN" \
-    >> "runs/gpu/logs/${ENV}_pretrain.log" 2>&1
+    >> "runs/gpu/logs/${ENV}_${RUN_NAME:-opal}_pretrain.log" 2>&1
   done_n=$(python3 -c "import json; print(json.load(open('$RUN/summary.json'))['steps_done'])" 2>/dev/null || echo x)
-  S=$OUT/stages/u$done_n; rm -rf "$S"; mkdir -p "$S"
+  S=$OUT/stages/${RUN_NAME:-opal}_u$done_n; rm -rf "$S"; mkdir -p "$S"
   cp -r "$RUN/primitives/seed_0" "$S/primitives"; cp "$RUN"/*.csv "$RUN/summary.json" "$S/" 2>/dev/null
   echo "stage $n: reached $done_n updates after $(( $(date +%s) - T0 )) s"
   [ "${CHECK:-1}" = 0 ] && continue  # CHECK=0: no device time on the checks (run them elsewhere)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from opal_jax.errors import DatasetError
+from opal_jax.errors import ConfigError, DatasetError
 
 if TYPE_CHECKING:  # windows.py imports jax; keep `import opal_jax.data.dataset` jax-free
     from opal_jax.data.windows import DeviceData
@@ -306,6 +306,36 @@ class Dataset:
         return dataclasses.replace(
             self, observations=self.observations[rows], actions=self.actions[rows],
             rewards=self.rewards[rows], terminals=self.terminals[rows], timeouts=timeouts,
+            infos={k: v[rows] for k, v in self.infos.items()},
+            next_observations=None if self.next_observations is None else self.next_observations[rows],
+            source=self.source if source is None else source)
+
+    def cut_episodes(self, bad: Any, before: int = 0, source: str | None = None) -> Dataset:
+        """A new Dataset: each episode up to its first row where `bad` (N,) is True, and `before`
+        rows less (what led up to it). A cut episode's new last row is flagged a time-out;
+        episodes left with no row are dropped (DatasetError if none is left)."""
+        bad = np.asarray(bad, bool)
+        if bad.shape != (len(self),):
+            raise DatasetError(f"cut_episodes: `bad` has shape {bad.shape}, the dataset has {len(self)} rows",
+                               source=self.source, field="bad")
+        if before < 0:
+            raise ConfigError(f"cut_episodes: before={before} must be >= 0")
+        starts, ends = self.episode_starts, self.episode_ends
+        episode_of = np.repeat(np.arange(self.num_episodes), self.episode_lengths)
+        first_bad = ends.copy()
+        hits = np.flatnonzero(bad)
+        np.minimum.at(first_bad, episode_of[hits], hits)
+        new_end = np.where(first_bad < ends, np.maximum(first_bad - before, starts), ends)
+        rows = np.flatnonzero(np.arange(len(self)) < new_end[episode_of])
+        if rows.size == 0:
+            raise DatasetError("cut_episodes: every episode was cut to nothing", source=self.source, field="episodes")
+        timeouts = self.timeouts.copy()
+        cut = (new_end < ends) & (new_end > starts)
+        timeouts[new_end[cut] - 1] = True
+        timeouts |= self.dones & ~self.terminals  # the dataset's unflagged last row
+        return dataclasses.replace(
+            self, observations=self.observations[rows], actions=self.actions[rows],
+            rewards=self.rewards[rows], terminals=self.terminals[rows], timeouts=timeouts[rows],
             infos={k: v[rows] for k, v in self.infos.items()},
             next_observations=None if self.next_observations is None else self.next_observations[rows],
             source=self.source if source is None else source)

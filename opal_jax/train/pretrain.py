@@ -76,6 +76,11 @@ class PretrainConfig:
     """Adam learning rate."""
     beta: float = 0.1
     """KL weight."""
+    cut_flips: int = -1
+    """Ant datasets: train on each episode only up to its first upside-down state
+    (`envs.antmaze.upside_down`) less this many steps before it (the lead-in to the flip), to
+    learn primitives without the flips; -1: off. The held-out episodes stay whole, so the
+    validation NLL stays comparable with uncut runs."""
     init_from: str | None = None
     """Saved Primitives directory (`primitives/seed_<s>` of an earlier run) that every seed starts
     from instead of random weights, with a fresh Adam state: continues a pretraining whose
@@ -158,6 +163,20 @@ def _start_params(init_from: str | None, cfg: opal.OPALConfig):
     return prim.params
 
 
+def cut_flips(ds, before: int):
+    """`ds` with every episode cut at its first upside-down ant state, `before` steps earlier
+    (Dataset.cut_episodes); prints what was cut. ConfigError unless the observations are
+    AntMaze's (qpos 15 + qvel 14, the torso quaternion at 3:7)."""
+    from opal_jax.envs.antmaze import OBS_SIZE, upside_down
+
+    if ds.obs_dim != OBS_SIZE:
+        raise ConfigError(f"cut_flips needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
+    cut = ds.cut_episodes(upside_down(ds.observations), before, source=f"{ds.source} [cut at flips]")
+    print(f"cut_flips={before}: {len(cut)} of {len(ds)} training rows kept, {cut.num_episodes} of "
+          f"{ds.num_episodes} episodes", flush=True)
+    return cut
+
+
 def _load(dataset):
     if isinstance(dataset, (str, os.PathLike)):
         from opal_jax.data.loaders import load_dataset
@@ -202,6 +221,8 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         val_batch = _val_batch(val_ds, cfg.c, config.val_windows)
     else:
         train_ds = ds
+    if config.cut_flips >= 0:
+        train_ds = cut_flips(train_ds, config.cut_flips)
     data = train_ds.to_device(cfg.c)
 
     if hparams is None:

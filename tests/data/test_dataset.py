@@ -180,3 +180,28 @@ def test_infos_wrong_length():
     with pytest.raises(DatasetError) as e:
         Dataset.from_arrays(**a, infos={"goal": np.zeros((9, 2))})
     assert e.value.field == "infos/goal"
+
+
+def test_cut_episodes_keeps_each_episode_up_to_before_its_first_bad_row():
+    # episodes of 6, 5 and 4 rows (the last one's end unflagged); obs[:, 0] = the row number
+    n = 15
+    timeouts = np.zeros(n, bool)
+    timeouts[[5, 10]] = True
+    ds = Dataset.from_arrays(np.arange(n, dtype=np.float32)[:, None], np.zeros((n, 1), np.float32),
+                             rewards=np.arange(n, dtype=np.float32), timeouts=timeouts)
+    bad = np.zeros(n, bool)
+    bad[[4, 5]] = True  # episode 0: first bad row 4 (of rows 0-5)
+    bad[6] = True  # episode 1 bad from its first row: dropped
+    cut = ds.cut_episodes(bad, before=1)
+    # episode 0 keeps rows 0-2 (row 4 and the one before it go), episode 1 is gone, episode 2 whole
+    np.testing.assert_array_equal(cut.observations[:, 0], [0, 1, 2, 11, 12, 13, 14])
+    np.testing.assert_array_equal(cut.rewards, [0, 1, 2, 11, 12, 13, 14])
+    np.testing.assert_array_equal(cut.episode_lengths, [3, 4])
+    assert cut.timeouts[2] and not cut.terminals.any()  # the cut episode ends in a time-out
+    assert cut.timeouts[-1]  # the unflagged last row is closed
+    np.testing.assert_array_equal(ds.cut_episodes(np.zeros(n, bool)).observations, ds.observations)
+    np.testing.assert_array_equal(ds.cut_episodes(bad).episode_lengths, [4, 4])  # before=0: rows 0-3
+    with pytest.raises(DatasetError, match="cut to nothing"):
+        ds.cut_episodes(np.ones(n, bool))
+    with pytest.raises(DatasetError, match="shape"):
+        ds.cut_episodes(bad[:-1])

@@ -127,3 +127,24 @@ def test_init_from_starts_every_seed_at_the_saved_weights(tmp_path):
     with pytest.raises(ConfigError, match="hidden"):
         pt.pretrain(data, num_updates=5, init_from=saved, c=3, hidden=32, latent_dim=4, batch_size=8,
                     progress=False, val_fraction=0.0)
+
+
+def test_cut_flips_trains_on_the_upright_part_of_ant_episodes(tmp_path):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
+    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
+    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]  # episode 1 (rows 20-39) turns over at row 25
+    timeouts = np.zeros(40, bool)
+    timeouts[[19, 39]] = True
+    ds = Dataset.from_arrays(obs, np.zeros((40, 8), np.float32), timeouts=timeouts)
+    cut = pt.cut_flips(ds, before=2)
+    np.testing.assert_array_equal(cut.episode_lengths, [20, 3])  # rows 20-22 of episode 1
+    np.testing.assert_array_equal(cut.observations, obs[:23])
+    with pytest.raises(ConfigError, match="AntMaze"):
+        pt.cut_flips(Dataset.from_arrays(obs[:, :4], np.zeros((40, 2), np.float32)), before=0)
+    # wired into pretrain: only the cut training set's windows are sampled (c = 5: 16 of them,
+    # the 3 kept rows of episode 1 hold no window; uncut there would be 16 + 16)
+    pt.pretrain(ds, pt.PretrainConfig(c=5, hidden=8, latent_dim=2, batch_size=4, num_updates=2, log_every=2,
+                                      val_fraction=0.0, eval_every=0, plots=False, progress=False, cut_flips=2),
+                run_dir=str(tmp_path))
+    assert json.loads((tmp_path / "opal_config.json").read_text())["train_windows"] == 16
