@@ -301,8 +301,12 @@ class Dataset:
         # rows of the chosen episodes, built without a Python loop over episodes
         offsets = np.repeat(self.episode_starts[indices] - np.cumsum(lengths) + lengths, lengths)
         rows = offsets + np.arange(int(lengths.sum()))
-        timeouts = self.timeouts[rows].copy()
-        timeouts |= self.dones[rows] & ~self.terminals[rows]  # the dataset's unflagged last row
+        return self._take_rows(rows, self.timeouts, source)
+
+    def _take_rows(self, rows: np.ndarray, timeouts: np.ndarray, source: str | None) -> Dataset:
+        """Rows `rows` of every field, with `timeouts` (N,) for the time-out flags; the dataset's
+        unflagged last row becomes a time-out, so every episode stays closed."""
+        timeouts = (timeouts | (self.dones & ~self.terminals))[rows]
         return dataclasses.replace(
             self, observations=self.observations[rows], actions=self.actions[rows],
             rewards=self.rewards[rows], terminals=self.terminals[rows], timeouts=timeouts,
@@ -332,13 +336,7 @@ class Dataset:
         timeouts = self.timeouts.copy()
         cut = (new_end < ends) & (new_end > starts)
         timeouts[new_end[cut] - 1] = True
-        timeouts |= self.dones & ~self.terminals  # the dataset's unflagged last row
-        return dataclasses.replace(
-            self, observations=self.observations[rows], actions=self.actions[rows],
-            rewards=self.rewards[rows], terminals=self.terminals[rows], timeouts=timeouts[rows],
-            infos={k: v[rows] for k, v in self.infos.items()},
-            next_observations=None if self.next_observations is None else self.next_observations[rows],
-            source=self.source if source is None else source)
+        return self._take_rows(rows, timeouts, source)
 
     def split_episodes(self, val_fraction: float, seed: int = 0) -> tuple[Dataset, Dataset]:
         """Random split by whole episodes -> (train, val); both keep the original episode order.
