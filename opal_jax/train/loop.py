@@ -25,6 +25,7 @@ import dataclasses
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -263,6 +264,9 @@ def train(
         def step_array(i):
             return sharding.place(np.asarray(i, np.int32), sharding.replicated(mesh))
     total = _ceil_to(cfg.num_steps, cfg.log_every)
+    if total != cfg.num_steps:
+        warnings.warn(f"{cfg.desc}: {cfg.num_steps} steps is not a multiple of log_every={cfg.log_every}; "
+                      f"whole chunks run, {total} steps in all", stacklevel=2)
     ckpt_every = _ceil_to(cfg.checkpoint_every, cfg.log_every) if cfg.checkpoint_every else 0
     eval_every = _ceil_to(cfg.eval_every, cfg.log_every) if cfg.eval_every else 0
 

@@ -26,6 +26,13 @@ def test_learns_known_answer():
     assert losses[-1] < losses[0] / 10
 
 
+def test_steps_round_up_to_whole_chunks_with_a_warning():
+    data, _ = toy.make_data()
+    with pytest.warns(UserWarning, match="60 steps in all"):
+        res = train(toy.init_fn, toy.step_fn, data, dataclasses.replace(CFG, num_steps=55, log_every=20), seeds=[0])
+    assert res.steps_done == 60 and [r["step"] for r in res.history] == [20, 40, 60]
+
+
 def test_seed_in_sweep_equals_solo_run():
     data, _ = toy.make_data()
     sweep = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1, 2, 3])
