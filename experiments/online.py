@@ -199,12 +199,11 @@ def _flat_policy(sac_cfg, deterministic=True):
 def _latent_policy(sac_cfg, c, deterministic=True):
     """The hierarchical policy: pi_psi picks z (its mean, or a sample) every c steps, the
     primitive policy's mode acts."""
+    from opal_jax import primitives as P
     from opal_jax.agents import sac
     from opal_jax.envs.hierarchical import hierarchical_policy
 
     task = lambda params, obs, key: sac.act(sac_cfg, params, obs, key, deterministic=deterministic)
-    from opal_jax import primitives as P
-
     return hierarchical_policy(task, P.decode_mode, c)  # the mode: exploration comes from pi_psi
 
 

@@ -26,7 +26,7 @@ mkdir -p "$OUT" data runs/gpu/logs
 . experiments/gpu/setup.sh
 export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
-[ -f "$DATA" ] || python3 -m opal_jax data generate --env "$ENV" --seed 0 --out "$DATA" 2>&1 | tail -3
+ensure_data "$ENV"
 echo "data ready after $(( $(date +%s) - T0 )) s"
 OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
 if [ -n "${PRETRAIN:-}" ]; then

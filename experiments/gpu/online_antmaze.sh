@@ -25,7 +25,7 @@ for job in $PLAN; do
   extra=${extra//,/ }; tag=$(sed -n 's/.*--tag \([^ ]*\).*/_\1/p' <<< "$extra")
   case $methods in
     sac_opal) ARGS="--primitives $PRIM --env-steps ${OPAL_STEPS:-2500000} --num-envs 1024 --updates-per-step 256 --learning-starts 20000";;
-    *) [ -f "$DATA" ] || python3 -m opal_jax data generate --env $ENV --seed 0 --out "$DATA" 2>&1 | tail -2
+    *) ensure_data "$ENV"
        ARGS="--dataset $DATA --env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;
   esac
   timeout $(( t + 120 )) python3 -m opal_jax online $COMMON --reward "$reward" --methods "$methods" $ARGS \

@@ -10,3 +10,8 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   && export PYTHONPATH=/tmp/site:$PWD || exit 1
 python3 -c "import mujoco, mujoco.mjx, tyro, tensorboardX" || { echo "setup.sh: a carried wheel is missing (list above)"; exit 1; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
+# ensure_data ENV: data/<ENV>.hdf5, our recipe with seed 0, generated unless it is there (it
+# stays while the machine is warm)
+ensure_data() {
+  [ -f "data/$1.hdf5" ] || python3 -m opal_jax data generate --env "$1" --seed 0 --out "data/$1.hdf5" 2>&1 | tail -3
+}

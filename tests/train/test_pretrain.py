@@ -148,3 +148,5 @@ def test_cut_flips_trains_on_the_upright_part_of_ant_episodes(tmp_path):
                                       val_fraction=0.0, eval_every=0, plots=False, progress=False, cut_flips=2),
                 run_dir=str(tmp_path))
     assert json.loads((tmp_path / "opal_config.json").read_text())["train_windows"] == 16
+    with pytest.raises(ConfigError, match="cut_flips=-2"):
+        pt.pretrain(ds, pt.PretrainConfig(c=5, hidden=8, val_fraction=0.0, progress=False, cut_flips=-2))
