@@ -32,7 +32,7 @@ import numpy as np
 from flax import struct
 
 from opal_jax.data.dataset import Dataset
-from opal_jax.data.windows import _check_c, window_starts
+from opal_jax.data.windows import check_c, window_starts
 from opal_jax.errors import ConfigError, DatasetError
 
 
@@ -135,7 +135,7 @@ def _discounted(dataset: Dataset, w: _WindowIndex, gamma: float) -> tuple[np.nda
 
 
 def _check(dataset: Dataset, c: int, gamma: float):
-    _check_c(c)
+    check_c(c)
     if not 0.0 < gamma <= 1.0:
         raise ConfigError(f"gamma must be in (0, 1], got {gamma}")
 

@@ -59,7 +59,8 @@ class DeviceData:
         return int(self.observations.shape[0])
 
 
-def _check_c(c: Any) -> int:
+def check_c(c: Any) -> int:
+    """`c` as an int, or a ConfigError unless it is a positive integer (bools are refused)."""
     if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 1:
         raise ConfigError(f"window length c must be a positive int, got {c!r}")
     return int(c)
@@ -68,7 +69,7 @@ def _check_c(c: Any) -> int:
 def window_starts(dataset: Dataset, c: int, allow_terminal_tail: bool = False) -> np.ndarray:
     """(M,) int64, every start t whose window t..t+c-1 lies inside one episode (or, with
     `allow_terminal_tail`, runs past an episode's terminal). Raises DatasetError if none fits."""
-    c = _check_c(c)
+    c = check_c(c)
     end = dataset.row_episode_end
     rows = np.arange(len(dataset), dtype=np.int64)
     valid = rows + c <= end
@@ -111,7 +112,7 @@ def _gather(xp, obs, actions, rewards, terminals, next_obs, episode_end, starts,
 
 
 def device_data(dataset: Dataset, c: int, *, allow_terminal_tail: bool = False) -> DeviceData:
-    c = _check_c(c)
+    c = check_c(c)
     starts = window_starts(dataset, c, allow_terminal_tail)
     return DeviceData(
         observations=jnp.asarray(dataset.observations), actions=jnp.asarray(dataset.actions),
@@ -126,7 +127,7 @@ def sample_windows(data: DeviceData, key: jax.Array, batch_size: int, c: int | N
     """`batch_size` windows drawn uniformly (with replacement) from the valid starts. Pure and
     jittable; `batch_size` and `c` are Python ints (static). `c` must equal the one `data` was
     built for (its starts are only valid for that length)."""
-    c = data.c if c is None else _check_c(c)
+    c = data.c if c is None else check_c(c)
     if c != data.c:
         raise ConfigError(f"sample_windows(c={c}) but DeviceData was built for c={data.c}; "
                           f"call dataset.to_device({c})")
@@ -140,7 +141,7 @@ def all_windows(dataset: Dataset, c: int, allow_terminal_tail: bool = False,
                 starts: np.ndarray | None = None) -> WindowBatch:
     """Every valid window (or those at `starts`) as a numpy WindowBatch, in row order: for
     relabelling a whole dataset and for cutting demonstrations into windows."""
-    c = _check_c(c)
+    c = check_c(c)
     if starts is None:
         starts = window_starts(dataset, c, allow_terminal_tail)
     starts = np.asarray(starts, np.int64)
