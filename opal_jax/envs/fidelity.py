@@ -22,6 +22,17 @@ between (`prior_episodes`). It reports their success rates and, for the ant, the
 end with the ant on its back. The data's episodes rarely flip, so a high rate means primitives
 that are unstable over whole episodes, whatever picks z.
 
+With `--replay-episodes N` it re-plays the first `--replay-steps` T steps of N held-out
+episodes from their recorded start states (`replay_episodes`), closed-loop, three ways: z = the
+encoder's posterior mean of each recorded c-step window in turn (`posterior`: the latents that
+relabelling gives D_hi, so a task policy that picked them would get this), z = the prior mean at
+the current state every c steps (`prior`), and the recorded actions open-loop (`replay`). For
+each it reports the fraction of episodes that end with the ant on its back, next to the
+recording's own (`recorded`), and the median xy distance from the recorded state after T steps.
+This separates two causes of flipping: if the posterior latents keep the ant upright, the
+primitive policy is stable and the choice of z is what flips it; if they flip it too, the
+primitive policy is unstable whatever picks z.
+
 `python -m opal_jax primitives check --primitives DIR --dataset FILE --env NAME` prints the
 summary (medians and means) and writes it as JSON with `--out`.
 """
@@ -39,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from opal_jax import primitives as P
-from opal_jax.data.windows import all_windows, window_starts
+from opal_jax.data.windows import all_windows, successor_observations, window_starts
 from opal_jax.errors import ConfigError, DatasetError
 from opal_jax.train.logging import write_text
 from opal_jax.train.pretrain import PretrainConfig
@@ -157,6 +168,86 @@ def prior_episodes(prim: P.Primitives, env, num_episodes: int, seed: int = 0,
     return out
 
 
+def held_out_episodes(dataset, steps: int, num_episodes: int, val_fraction: float = PretrainConfig.val_fraction,
+                      split_seed: int = PretrainConfig.split_seed):
+    """(held-out Dataset, start rows in it) of up to `num_episodes` evenly spaced episodes of the
+    pretraining split's held-out part that have at least `steps` rows."""
+    for key in ("qpos", "qvel"):
+        if key not in dataset.infos:
+            raise DatasetError(f"replayed episodes need the physics state (infos/{key}); the dataset has "
+                               f"infos {sorted(dataset.infos)}", source=dataset.source, field=f"infos/{key}")
+    if val_fraction > 0:
+        dataset = dataset.split_episodes(val_fraction, seed=split_seed)[1]
+    starts = dataset.episode_starts[dataset.episode_lengths >= steps]
+    if starts.size == 0:
+        raise DatasetError(f"no held-out episode has {steps} steps (--replay-steps; the longest has "
+                           f"{int(dataset.episode_lengths.max())})", source=dataset.source)
+    if num_episodes < starts.size:
+        starts = starts[np.linspace(0, starts.size - 1, num_episodes).round().astype(np.int64)]
+    return dataset, starts
+
+
+@functools.partial(jax.jit, static_argnames=("env", "use_prior"))
+def _episode_final_obs(prim, qpos0, qvel0, zs, *, env, use_prior: bool):
+    """(N, obs_dim) last observations from restored states, closed-loop: window k plays the
+    primitive policy's mode for c steps with z = zs[:, k] or, with `use_prior`, the prior mean at
+    the window's first state."""
+    def one(qp, qv, z_seq):
+        def window(s, zk):
+            z = P.prior(prim, s.obs)[0] if use_prior else zk
+            s, _ = jax.lax.scan(lambda s, _: (env.step(s, P.decode(prim, s.obs, z)), None), s, None, length=prim.c)
+            return s, None
+
+        s, _ = jax.lax.scan(window, env.restore(qp, qv, jnp.zeros(2, jnp.float32)), z_seq)
+        return s.obs
+
+    return jax.vmap(one)(qpos0, qvel0, zs)
+
+
+@functools.partial(jax.jit, static_argnames=("env",))
+def _replay_final_obs(qpos0, qvel0, actions, *, env):
+    """(N, obs_dim) last observations of the recorded actions (N, T, da) replayed open-loop."""
+    def one(qp, qv, a_seq):
+        s, _ = jax.lax.scan(lambda s, a: (env.step(s, a), None), env.restore(qp, qv, jnp.zeros(2, jnp.float32)), a_seq)
+        return s.obs
+
+    return jax.vmap(one)(qpos0, qvel0, actions)
+
+
+def replay_episodes(prim: P.Primitives, env, dataset, num_episodes: int, steps: int = 1000,
+                    val_fraction: float = PretrainConfig.val_fraction, split_seed: int = PretrainConfig.split_seed,
+                    xy_dims=(0, 1)) -> dict[str, float]:
+    """Held-out episodes re-played closed-loop from their recorded start states (module docstring)
+    -> {'replay_episodes', 'replay_steps', '<way>_xy_error_median'} and, for envs with
+    `upside_down` (the ant), {'<way>_flipped'} for way in posterior / prior / replay (and
+    'recorded_flipped'): fractions of the episodes that end on the ant's back."""
+    if num_episodes < 1:
+        raise ConfigError(f"replay episodes: num_episodes={num_episodes} must be >= 1")
+    if steps < prim.c or steps % prim.c:
+        raise ConfigError(f"replay steps={steps} must be a positive multiple of c={prim.c}")
+    data, starts = held_out_episodes(dataset, steps, num_episodes, val_fraction, split_seed)
+    n, k, c = len(starts), steps // prim.c, prim.c
+    rows = starts[:, None] + np.arange(steps)  # (N, T)
+    obs, act = data.observations[rows], data.actions[rows]
+    z_post = jax.jit(P.encode)(prim, jnp.asarray(obs.reshape(n, k, c, -1)), jnp.asarray(act.reshape(n, k, c, -1)))
+    qpos0, qvel0 = jnp.asarray(data.infos["qpos"][starts]), jnp.asarray(data.infos["qvel"][starts])
+    final = {
+        "recorded": successor_observations(data)[rows[:, -1]],
+        "posterior": np.asarray(_episode_final_obs(prim, qpos0, qvel0, z_post, env=env, use_prior=False)),
+        "prior": np.asarray(_episode_final_obs(prim, qpos0, qvel0, z_post, env=env, use_prior=True)),
+        "replay": np.asarray(_replay_final_obs(qpos0, qvel0, jnp.asarray(act), env=env)),
+    }
+    xy = list(xy_dims)
+    out: dict[str, float] = {"replay_episodes": int(n), "replay_steps": int(steps)}
+    for way, o in final.items():
+        if way != "recorded":
+            err = np.linalg.norm(o[:, xy] - final["recorded"][:, xy], axis=-1)
+            out[f"{way}_xy_error_median"] = float(np.median(err))
+        if hasattr(env, "upside_down"):
+            out[f"{way}_flipped"] = float(np.mean(np.asarray(env.upside_down(jnp.asarray(o)))))
+    return out
+
+
 def check(prim: P.Primitives, dataset, env, num_windows: int = 1024,
           val_fraction: float = PretrainConfig.val_fraction, split_seed: int = PretrainConfig.split_seed,
           xy_dims=(0, 1)) -> dict[str, float]:
@@ -175,18 +266,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split-seed", type=int, default=PretrainConfig.split_seed, help="pretraining's split seed")
     parser.add_argument("--prior-episodes", type=int, default=0,
                         help="also play this many whole evaluation episodes with z from the prior (0: none)")
+    parser.add_argument("--replay-episodes", type=int, default=0,
+                        help="also re-play this many held-out episodes from their start states, z from the encoder "
+                             "and from the prior (0: none)")
+    parser.add_argument("--replay-steps", type=int, default=1000, help="steps of each re-played episode")
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.num_windows < 1:
         raise ConfigError(f"--num-windows {args.num_windows} must be >= 1")
     if args.prior_episodes < 0:
         raise ConfigError(f"--prior-episodes {args.prior_episodes} must be >= 0")
+    if args.replay_episodes < 0:
+        raise ConfigError(f"--replay-episodes {args.replay_episodes} must be >= 0")
     from opal_jax.data.loaders import load_dataset
     from opal_jax.envs.registry import make_env
 
     prim = P.Primitives.load(args.primitives)
     env = make_env(args.env, terminate_on_success=False)
-    summary = check(prim, load_dataset(args.dataset), env, args.num_windows, args.val_fraction, args.split_seed)
+    dataset = load_dataset(args.dataset)
+    summary = check(prim, dataset, env, args.num_windows, args.val_fraction, args.split_seed)
+    if args.replay_episodes:
+        summary.update(replay_episodes(prim, env, dataset, args.replay_episodes, args.replay_steps,
+                                       args.val_fraction, args.split_seed))
     if args.prior_episodes:
         summary.update(prior_episodes(prim, make_env(args.env), args.prior_episodes))
     summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env)

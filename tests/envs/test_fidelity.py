@@ -119,3 +119,66 @@ def test_prior_episodes_report_rates_and_flips(setup):
     assert out["prior_mean_flipped"] == 1.0 and out["prior_sample_flipped"] == 1.0
     with pytest.raises(ConfigError):
         fidelity.prior_episodes(prim, tipping, 0)
+
+
+
+def test_replay_episodes_known_answers(setup):
+    """Episodes recorded with latents the check does not know: the recorded actions re-play them
+    exactly (the simulation is deterministic), and the `posterior` and `prior` ways equal stepping
+    by hand with the encoder's latent of each recorded window and with the prior mean."""
+    env, prim, qpos, qvel, fns = setup
+    restore, step, decode = fns
+    prior_mean = jax.jit(lambda o: P.prior(prim, o)[0])
+    encode = jax.jit(lambda o, a: P.encode(prim, o, a))
+    steps, n_ep = 3 * C, len(qpos)
+
+    def play(qp, qv, pick_z):  # plain Python: z = pick_z(k, obs) at the start of window k
+        s = restore(jnp.asarray(qp), jnp.asarray(qv), jnp.zeros(2))
+        obs, act = [], []
+        for t in range(steps):
+            if t % C == 0:
+                z = pick_z(t // C, s.obs)
+            a = decode(s.obs, z)
+            obs.append(np.asarray(s.obs)), act.append(np.asarray(a))
+            s = step(s, a)
+        return np.asarray(obs), np.asarray(act), np.asarray(s.obs)
+
+    z_true = 3.0 * np.asarray(jax.random.normal(jax.random.key(5), (n_ep, 3, 2)))
+    rec = [play(qp, qv, lambda k, o, i=i: jnp.asarray(z_true[i, k])) for i, (qp, qv) in enumerate(zip(qpos, qvel, strict=True))]
+    obs = np.concatenate([r[0] for r in rec]).astype(np.float32)
+    act = np.concatenate([r[1] for r in rec]).astype(np.float32)
+    nxt = np.concatenate([np.concatenate([r[0][1:], r[2][None]]) for r in rec]).astype(np.float32)
+    timeouts = np.zeros(len(obs), bool)
+    timeouts[steps - 1::steps] = True
+    infos = {"qpos": np.repeat(qpos, steps, 0), "qvel": np.repeat(qvel, steps, 0)}  # only row 0 of each is read
+    ds = Dataset.from_arrays(obs, act, timeouts=timeouts, infos=infos, next_observations=nxt)
+    final = np.asarray([r[2] for r in rec])
+
+    post, prior = [], []
+    for i, (qp, qv) in enumerate(zip(qpos, qvel, strict=True)):
+        o_i, a_i = obs[i * steps:(i + 1) * steps], act[i * steps:(i + 1) * steps]
+        z_rec = encode(jnp.asarray(o_i.reshape(3, C, -1)), jnp.asarray(a_i.reshape(3, C, -1)))
+        post.append(play(qp, qv, lambda k, o, z_rec=z_rec: z_rec[k])[2])
+        prior.append(play(qp, qv, lambda k, o: prior_mean(o))[2])
+    hand = {"posterior": np.asarray(post), "prior": np.asarray(prior)}
+
+    tipping = make_env("pointmaze-umaze", terminate_on_success=False)
+    cut = float(np.median(final[:, 0]))  # 'on its back' where x < the median final x of the recordings
+    tipping.upside_down = lambda o: o[..., 0] < cut
+    out = fidelity.replay_episodes(prim, tipping, ds, num_episodes=10, steps=steps, val_fraction=0.0)
+    assert out["replay_episodes"] == n_ep and out["replay_steps"] == steps
+    assert out["replay_xy_error_median"] < 1e-4
+    assert out["recorded_flipped"] == out["replay_flipped"] == 0.5
+    for way, f in hand.items():
+        err = np.linalg.norm(f[:, :2] - final[:, :2], axis=-1)
+        assert out[f"{way}_xy_error_median"] == pytest.approx(float(np.median(err)), abs=1e-4)
+        assert out[f"{way}_flipped"] == float(np.mean(f[:, 0] < cut))
+        assert np.median(err) > 1e-3  # the recordings' latents were neither: the check sees the difference
+
+    with pytest.raises(ConfigError, match="multiple of c"):
+        fidelity.replay_episodes(prim, tipping, ds, 2, steps=C + 1, val_fraction=0.0)
+    with pytest.raises(DatasetError, match="no held-out episode has"):
+        fidelity.replay_episodes(prim, tipping, ds, 2, steps=steps + C, val_fraction=0.0)
+    with pytest.raises(DatasetError, match="infos/qpos"):
+        fidelity.replay_episodes(prim, tipping, Dataset.from_arrays(obs, act, timeouts=timeouts), 2, steps=C,
+                                 val_fraction=0.0)
