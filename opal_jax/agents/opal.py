@@ -52,11 +52,19 @@ class OPALConfig:
     """Upper action bound (as action_low)."""
     grad_clip: float | None = None
     """Clip gradients to this global norm; None: no clipping (the paper's setting)."""
+    decoder_obs_from: int = 0
+    """The primitive policy sees obs[decoder_obs_from:] only: 2 hides AntMaze's xy (obs[0:2]), so a
+    primitive acts the same wherever it is, as the data's controller does (it sees the 27-d body
+    state and the waypoint's direction). 0 (the paper): the whole state. Encoder and prior see it all."""
     shuffle_encoder_time: bool = False
     """Control experiment: permute the encoder's input steps at random in every window (the
     decoder still sees them in order). Removes the temporal order the encoder may use."""
 
     def __post_init__(self):
+        if (isinstance(self.decoder_obs_from, bool) or not isinstance(self.decoder_obs_from, int)
+                or not 0 <= self.decoder_obs_from < self.obs_dim):
+            raise ConfigError(f"OPALConfig.decoder_obs_from must be an int in [0, obs_dim={self.obs_dim}), "
+                              f"got {self.decoder_obs_from!r}")
         for name in ("obs_dim", "act_dim", "c", "latent_dim", "hidden", "gru_layers", "batch_size"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -110,6 +118,11 @@ def decoder_net(cfg: OPALConfig):
     return cls(cfg.hidden, cfg.act_dim, cfg.action_dist, cfg.action_low, cfg.action_high)
 
 
+def decoder_obs(cfg: OPALConfig, obs):
+    """The part of the state (..., ds) the primitive policy sees (`decoder_obs_from`)."""
+    return obs[..., cfg.decoder_obs_from:] if cfg.decoder_obs_from else obs
+
+
 def shuffle_time(key: jax.Array, *seqs):
     """Permute the time axis (-2) of every (B, c, .) array with one random permutation per window,
     the same permutation for all `seqs`."""
@@ -133,7 +146,7 @@ def init_params(key: jax.Array, cfg: OPALConfig) -> dict:
     z = jnp.zeros((1, cfg.latent_dim))
     return {
         "encoder": encoder_net(cfg).init(k_enc, obs, act)["params"],
-        "decoder": decoder_net(cfg).init(k_dec, obs[:, 0], z, act[:, 0])["params"],
+        "decoder": decoder_net(cfg).init(k_dec, decoder_obs(cfg, obs[:, 0]), z, act[:, 0])["params"],
         "prior": prior_net(cfg).init(k_pr, obs[:, 0])["params"],
     }
 
@@ -171,12 +184,12 @@ def prior(params, cfg: OPALConfig, s0):
 
 def action_log_prob(params, cfg: OPALConfig, obs, z, actions):
     """log pi(a | s, z), shapes (..., ds), (..., dz), (..., da) -> (...)."""
-    return decoder_net(cfg).apply({"params": params["decoder"]}, obs, z, actions)
+    return decoder_net(cfg).apply({"params": params["decoder"]}, decoder_obs(cfg, obs), z, actions)
 
 
 def primitive_action(params, cfg: OPALConfig, obs, z, key: jax.Array | None = None):
     """An action of the primitive policy: a sample if `key` is given, else its mode."""
-    net = decoder_net(cfg)
+    net, obs = decoder_net(cfg), decoder_obs(cfg, obs)
     if key is None:
         return net.apply({"params": params["decoder"]}, obs, z, method=net.mode)
     return net.apply({"params": params["decoder"]}, obs, z, key, method=net.sample)

@@ -72,6 +72,9 @@ class PretrainConfig:
     """'clipped' or 'tanh' Gaussian primitive policy."""
     grad_clip: float | None = None
     """Global-norm gradient clipping (None: off)."""
+    decoder_obs_from: int = 0
+    """The primitive policy sees obs[decoder_obs_from:] only (2: AntMaze without xy; 0: the whole
+    state, the paper's). `OPALConfig.decoder_obs_from`."""
     lr: float = 1e-3
     """Adam learning rate."""
     beta: float = 0.1
@@ -104,7 +107,7 @@ class PretrainConfig:
             obs_dim=obs_dim, act_dim=act_dim, c=self.c, latent_dim=self.latent_dim, hidden=hidden,
             gru_layers=layers, batch_size=self.batch_size, autoregressive=self.autoregressive,
             action_dist=self.action_dist, action_low=action_low, action_high=action_high,
-            grad_clip=self.grad_clip)
+            grad_clip=self.grad_clip, decoder_obs_from=self.decoder_obs_from)
 
 
 def action_bounds(dataset) -> tuple[Any, Any]:

@@ -106,6 +106,23 @@ def test_autoregressive_and_tanh_variants_train_finite():
         assert a.shape == (8, 2) and np.all(np.abs(np.asarray(a)) <= 1.0)
 
 
+def test_decoder_obs_from_hides_the_leading_state_dims_from_the_primitive_policy_only():
+    cfg = opal.OPALConfig(**{**CFG.__dict__, "decoder_obs_from": 1})
+    params = _init(jax.random.key(0), cfg).params
+    assert params["decoder"]["trunk"]["hidden_0"]["kernel"].shape[0] == 2 + 4  # obs[1:] and z
+    obs, z, a = jnp.asarray([[0.5, -0.2, 0.7]]), jnp.full((1, 4), 0.3), jnp.asarray([[0.1, -0.4]])
+    moved = obs.at[:, 0].add(5.0)  # only the hidden dimension changes
+    for f in (lambda o: opal.primitive_action(params, cfg, o, z), lambda o: opal.action_log_prob(params, cfg, o, z, a)):
+        np.testing.assert_array_equal(np.asarray(f(obs)), np.asarray(f(moved)))
+        assert not np.allclose(np.asarray(f(obs)), np.asarray(f(obs.at[:, 1].add(5.0))))
+    assert not np.allclose(opal.prior(params, cfg, obs)[0], opal.prior(params, cfg, moved)[0])  # the prior sees it
+    state, m = jax.jit(opal.update, static_argnums=3)(_init(jax.random.key(0), cfg), _batch(), jax.random.key(1), cfg)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    for bad in (-1, 3, True, 1.0):
+        with pytest.raises(ConfigError, match="decoder_obs_from"):
+            opal.OPALConfig(**{**CFG.__dict__, "decoder_obs_from": bad})
+
+
 def test_autoregressive_policy_is_causal_over_action_dims():
     cfg = opal.OPALConfig(obs_dim=3, act_dim=3, c=3, latent_dim=4, hidden=16, gru_layers=1, autoregressive=True)
     net = opal.decoder_net(cfg)
