@@ -3,8 +3,8 @@
 # primitives of every stage kept and checked, to see how primitive quality grows with updates:
 #   bash experiments/gpu/pretrain_stages.sh ENV "updates:seconds ..."
 # e.g. "60000:110 130000:130 200000:130". Each stage resumes the same run (runs/gpu/<env>/<RUN_NAME>,
-# orbax checkpoints) up to `updates` within `seconds`; then its primitives are copied to
-# $OUT/stages/<RUN_NAME>_u<updates reached>/ and checked by `primitives check --prior-episodes 100`
+# orbax checkpoints) up to `updates` within `seconds`; then its primitives come back as
+# $OUT/<RUN_NAME>_u<updates reached>.tgz (primitives/, the CSVs, summary.json) and are checked by `primitives check --prior-episodes 100`
 # (10-step fidelity, and whole episodes driven by the prior alone: success, flipped; PRIOR_EPISODES
 # of them, default 100; CHECK=0 skips the checks, to run them on another machine).
 # PRETRAIN_INIT=DIR starts from saved primitives instead of random weights (a carried-in stage).
@@ -18,7 +18,7 @@ ENV=${1:-antmaze-medium-diverse}
 STAGES=${2:-"60000:110 130000:130 200000:130"}
 OUT=${OUT:-runs/gpu/out}
 T0=$(date +%s)
-mkdir -p "$OUT/stages" data runs/gpu/logs
+mkdir -p "$OUT" data runs/gpu/logs runs/gpu/stages
 . experiments/gpu/setup.sh
 export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
@@ -32,13 +32,15 @@ for st in $STAGES; do
     --eval-every 10000 --checkpoint-every 10000 --no-plots --no-progress --run-dir "$RUN" \
     >> "runs/gpu/logs/${ENV}_${RUN_NAME:-opal}_pretrain.log" 2>&1
   done_n=$(python3 -c "import json; print(json.load(open('$RUN/summary.json'))['steps_done'])" 2>/dev/null || echo x)
-  S=$OUT/stages/${RUN_NAME:-opal}_u$done_n; rm -rf "$S"; mkdir -p "$S"
+  NAME=${RUN_NAME:-opal}_u$done_n; S=runs/gpu/stages/$NAME; rm -rf "$S"; mkdir -p "$S"
   cp -r "$RUN/primitives/seed_0" "$S/primitives"; cp "$RUN"/*.csv "$RUN/summary.json" "$S/" 2>/dev/null
   echo "stage $n: reached $done_n updates after $(( $(date +%s) - T0 )) s"
-  [ "${CHECK:-1}" = 0 ] && continue  # CHECK=0: no device time on the checks (run them elsewhere)
-  python3 -m opal_jax primitives check --primitives "$S/primitives" --dataset "$DATA" --env "${ENV%-diverse}" \
-    --prior-episodes "${PRIOR_EPISODES:-100}" --out "$S/fidelity_prior.json" > "$S/check.log" 2>&1
-  tail -3 "$S/check.log"; echo "checked after $(( $(date +%s) - T0 )) s"
+  if [ "${CHECK:-1}" != 0 ]; then  # CHECK=0: no device time on the checks (run them elsewhere)
+    python3 -m opal_jax primitives check --primitives "$S/primitives" --dataset "$DATA" --env "${ENV%-diverse}" \
+      --prior-episodes "${PRIOR_EPISODES:-100}" --out "$S/fidelity_prior.json" > "$S/check.log" 2>&1
+    tail -3 "$S/check.log"; echo "checked after $(( $(date +%s) - T0 )) s"
+  fi
+  tar czf "$OUT/$NAME.tgz" -C runs/gpu/stages "$NAME"  # one file a stage: $OUT keeps 8 files, 2 folders down
 done
-cp runs/gpu/logs/*.log "$OUT/"
+tar czf "$OUT/logs.tgz" runs/gpu/logs
 echo "call took $(( $(date +%s) - T0 )) s"; du -sh "$OUT"
