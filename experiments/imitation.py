@@ -444,6 +444,10 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """Appended to the results' tag and file name (e.g. '_cpu_prim': other primitives)."""
     progress: bool = True
     """Progress bars."""
+    resume: bool = True
+    """Skip a method whose results file is already there, written with these same settings (its
+    `config`, `methods`, `progress` and `resume` aside): a run cut off after a method picks up at
+    the next one. `--no-resume` runs every method again."""
 
     def __post_init__(self):
         if not re.fullmatch(r"[A-Za-z0-9_.-]*", self.tag_suffix):
@@ -474,6 +478,23 @@ def _sampled_note(evals: dict) -> str:
     return f", sampled {evals['final_success_sampled']}" if "final_success_sampled" in evals else ""
 
 
+_RESUME_IGNORES = ("methods", "progress", "resume")
+
+
+def finished_result(cfg: ImitationConfig, method: str) -> str | None:
+    """The results file of `method` if it exists and was written with `cfg`'s settings (those in
+    `_RESUME_IGNORES` aside), else None."""
+    path = os.path.join(cfg.out, dataset_env_name(cfg.env), f"{result_tag(method, cfg.tag_suffix)}.json")
+    try:
+        with open(path) as f:
+            stored = json.load(f).get("config", {})
+    except (OSError, ValueError):
+        return None
+    want = json.loads(json.dumps(dataclasses.asdict(cfg), default=_json_default))
+    same = all(stored.get(k) == v for k, v in want.items() if k not in _RESUME_IGNORES)
+    return path if same else None
+
+
 def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     from opal_jax import primitives as P
     from opal_jax.data import Dataset
@@ -485,7 +506,16 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     seeds = parse_seeds(cfg.seeds)
     spec = parse_name(cfg.env)
     env_id = spec.dataset_name
-    methods = cfg.methods.split(",")
+    methods, written = cfg.methods.split(","), {}
+    if cfg.resume:
+        for m in list(methods):
+            path = finished_result(cfg, m)
+            if path:
+                print(f"[imitation] {m}: {path} was written with these settings; skipped (--no-resume reruns it)")
+                methods.remove(m)
+                written[m] = path
+        if not methods:
+            return written
     env = cached_env(spec.env_name)
     t_start = time.time()
 
@@ -530,7 +560,6 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     common = {"env": env_id, "seeds": seeds, "eval_episodes": cfg.eval_episodes,
               "command": "python -m opal_jax imitation " + " ".join(shlex.quote(a) for a in (argv or [])), "num_demos": cfg.num_demos, "demo_lengths": lengths,
               "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name()}
-    written = {}
     demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
     x_noise = (jnp.asarray(cfg.obs_noise * demo_ds.observations.std(axis=0), jnp.float32)
                if cfg.obs_noise > 0 else None)

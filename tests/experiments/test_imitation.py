@@ -3,6 +3,7 @@ episodes cut at success; BC learns a known map; a tiny end-to-end CLI run writes
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -94,6 +95,27 @@ def test_tag_suffix_names_the_results():
     assert imitation.result_tag("bc", "_cpu_prim") == "il_bc_cpu_prim"
 
 
+
+def test_resume_skips_only_methods_finished_with_the_same_settings(tmp_path, capsys):
+    cfg = imitation.ImitationConfig(env="pointmaze-umaze", methods="bc,bc_opal", out=str(tmp_path), progress=False)
+    assert imitation.finished_result(cfg, "bc") is None  # nothing written yet
+    payload = {"final_success": [0.5], "config": dataclasses.asdict(cfg)}
+    path = imitation.write_results(str(tmp_path), "pointmaze-umaze-diverse", "il_bc", payload)
+    assert imitation.finished_result(cfg, "bc") == path
+    assert imitation.finished_result(cfg, "bc_opal") is None
+    # methods, progress and resume do not matter; any other setting does
+    assert imitation.finished_result(dataclasses.replace(cfg, methods="bc", progress=True), "bc") == path
+    assert imitation.finished_result(dataclasses.replace(cfg, bc_steps=cfg.bc_steps + 1), "bc") is None
+    assert imitation.finished_result(dataclasses.replace(cfg, tag_suffix="_x"), "bc") is None  # another file
+    # every method finished: run() returns their files without collecting demos or training
+    only_bc = dataclasses.replace(cfg, methods="bc")
+    assert imitation.run(only_bc) == {"bc": path}
+    assert "skipped" in capsys.readouterr().out
+    with open(path, "w") as f:
+        f.write("{not json")
+    assert imitation.finished_result(cfg, "bc") is None  # a torn file is run again
+
+
 @pytest.mark.slow
 def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
     from opal_jax.data import write_d4rl
@@ -123,6 +145,10 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress"]
     assert imitation.main(argv) == 0
+    files = {m: out / "pointmaze-umaze-diverse" / f"il_{m}_tiny.json" for m in ("bc_opal", "bc_pretrained")}
+    written = {m: f.read_text() for m, f in files.items()}
+    assert imitation.main(argv) == 0  # the same command again: both methods are done, nothing reruns
+    assert {m: f.read_text() for m, f in files.items()} == written
     for method in ("bc_opal", "bc_pretrained"):
         res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}_tiny.json").read_text())
         assert res["method"] == method and res["seeds"] == [0, 1] and res["tag"] == f"il_{method}_tiny"
