@@ -115,16 +115,21 @@ def window_fidelity(prim: P.Primitives, env, windows, qpos0, qvel0, xy_dims=(0, 
     }
 
 
+def _held_out(dataset, val_fraction: float, split_seed: int, what: str):
+    """The episodes pretraining held out (its split; all of them with val_fraction 0), after
+    checking that the dataset recorded the physics state, which `what` needs."""
+    for key in ("qpos", "qvel"):
+        if key not in dataset.infos:
+            raise DatasetError(f"{what} needs the physics state (infos/{key}); the dataset has "
+                               f"infos {sorted(dataset.infos)}", source=dataset.source, field=f"infos/{key}")
+    return dataset.split_episodes(val_fraction, seed=split_seed)[1] if val_fraction > 0 else dataset
+
+
 def held_out_windows(dataset, c: int, num_windows: int, val_fraction: float = PretrainConfig.val_fraction,
                      split_seed: int = PretrainConfig.split_seed):
     """(WindowBatch, qpos0, qvel0) of up to `num_windows` evenly spaced full windows of the
     episodes pretraining held out (the same split: `val_fraction`, `split_seed`)."""
-    for key in ("qpos", "qvel"):
-        if key not in dataset.infos:
-            raise DatasetError(f"closed-loop fidelity needs the physics state (infos/{key}); the dataset has "
-                               f"infos {sorted(dataset.infos)}", source=dataset.source, field=f"infos/{key}")
-    if val_fraction > 0:
-        dataset = dataset.split_episodes(val_fraction, seed=split_seed)[1]
+    dataset = _held_out(dataset, val_fraction, split_seed, "closed-loop fidelity")
     starts = window_starts(dataset, c)
     if starts.size == 0:
         raise DatasetError(f"no full window of length {c} in the held-out episodes", source=dataset.source)
@@ -172,12 +177,7 @@ def held_out_episodes(dataset, steps: int, num_episodes: int, val_fraction: floa
                       split_seed: int = PretrainConfig.split_seed):
     """(held-out Dataset, start rows in it) of up to `num_episodes` evenly spaced episodes of the
     pretraining split's held-out part that have at least `steps` rows."""
-    for key in ("qpos", "qvel"):
-        if key not in dataset.infos:
-            raise DatasetError(f"replayed episodes need the physics state (infos/{key}); the dataset has "
-                               f"infos {sorted(dataset.infos)}", source=dataset.source, field=f"infos/{key}")
-    if val_fraction > 0:
-        dataset = dataset.split_episodes(val_fraction, seed=split_seed)[1]
+    dataset = _held_out(dataset, val_fraction, split_seed, "replayed episodes")
     starts = dataset.episode_starts[dataset.episode_lengths >= steps]
     if starts.size == 0:
         raise DatasetError(f"no held-out episode has {steps} steps (--replay-steps; the longest has "
