@@ -4,7 +4,8 @@
 # e.g. PRIMITIVES=runs/gpu/antmaze-medium-diverse/opal/primitives/seed_0 (from offline_antmaze.sh
 # PRETRAIN=... on the same warm machine, or carried in), plan "sac_opal:sparse:230 sac_opal:dense:230".
 # Each run is `online --time-limit <seconds>`: it stops in time, evaluates and writes its results
-# with the env steps reached. sac_bc needs the dataset (regenerated here unless data/ has it).
+# with the env steps reached. sac_bc needs the dataset (regenerated here unless data/ has it);
+# sac reads none (PRIMITIVES is then unused: any word).
 # An optional 4th field is more `online` arguments, commas for spaces, e.g.
 # "sac_opal:sparse:230:--kl-weight,0.001,--eval-sampled,--tag,kl0.001" (give a --tag, so the
 # run does not overwrite the default-settings results).
@@ -25,6 +26,7 @@ for job in $PLAN; do
   extra=${extra//,/ }; tag=$(sed -n 's/.*--tag \([^ ]*\).*/_\1/p' <<< "$extra")
   case $methods in
     sac_opal) ARGS="--primitives $PRIM --env-steps ${OPAL_STEPS:-2500000} --num-envs 1024 --updates-per-step 256 --learning-starts 20000";;
+    sac) ARGS="--env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;  # reads no dataset
     *) ensure_data "$ENV"
        ARGS="--dataset $DATA --env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;
   esac
