@@ -62,20 +62,20 @@ def closed_loop_xy(prim: P.Primitives, env, qpos0, qvel0, z, steps: int | None =
     steps = prim.c if steps is None else int(steps)
     z = jnp.asarray(z)
     zs = jnp.broadcast_to(z[:, None], (z.shape[0], steps, z.shape[-1]))
-    return _rollout_xy(prim, jnp.asarray(qpos0), jnp.asarray(qvel0), zs, env=env, latent=True)
+    return _rollout(prim, jnp.asarray(qpos0), jnp.asarray(qvel0), zs, env=env, latent=True)[0]
 
 
 def replay_xy(qpos0, qvel0, actions, *, env) -> jax.Array:
     """(N, T + 1, 2) xy paths of the recorded actions (N, T, da) replayed open-loop from the
     restored states: the noise floor of the comparison (0 when the simulation is deterministic and
     the same as the recording's)."""
-    return _rollout_xy(None, jnp.asarray(qpos0), jnp.asarray(qvel0), jnp.asarray(actions), env=env, latent=False)
+    return _rollout(None, jnp.asarray(qpos0), jnp.asarray(qvel0), jnp.asarray(actions), env=env, latent=False)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("env", "latent"))
-def _rollout_xy(prim, qpos0, qvel0, xs, *, env, latent: bool):
-    """xy paths from restored states, step t driven by xs[:, t]: a latent decoded by `prim`'s
-    primitive policy (`latent`) or an action."""
+def _rollout(prim, qpos0, qvel0, xs, *, env, latent: bool):
+    """(xy paths (N, T + 1, 2), last observations (N, ds)) from restored states, step t driven by
+    xs[:, t]: a latent decoded by `prim`'s primitive policy (`latent`) or an action."""
     def one(qp, qv, x_seq):
         s0 = env.restore(qp, qv, jnp.zeros(2, jnp.float32))
 
@@ -83,8 +83,8 @@ def _rollout_xy(prim, qpos0, qvel0, xs, *, env, latent: bool):
             s = env.step(s, P.decode(prim, s.obs, x) if latent else x)
             return s, env.get_xy(s.data)
 
-        _, xy = jax.lax.scan(body, s0, x_seq)
-        return jnp.concatenate([env.get_xy(s0.data)[None], xy], 0)
+        s, xy = jax.lax.scan(body, s0, x_seq)
+        return jnp.concatenate([env.get_xy(s0.data)[None], xy], 0), s.obs
 
     return jax.vmap(one)(qpos0, qvel0, xs)
 
@@ -187,31 +187,20 @@ def held_out_episodes(dataset, steps: int, num_episodes: int, val_fraction: floa
     return dataset, starts
 
 
-@functools.partial(jax.jit, static_argnames=("env", "use_prior"))
-def _episode_final_obs(prim, qpos0, qvel0, zs, *, env, use_prior: bool):
-    """(N, obs_dim) last observations from restored states, closed-loop: window k plays the
-    primitive policy's mode for c steps with z = zs[:, k] or, with `use_prior`, the prior mean at
-    the window's first state."""
-    def one(qp, qv, z_seq):
-        def window(s, zk):
-            z = P.prior(prim, s.obs)[0] if use_prior else zk
+@functools.partial(jax.jit, static_argnames=("env", "windows"))
+def _prior_final_obs(prim, qpos0, qvel0, *, env, windows: int):
+    """(N, ds) last observations from restored states after `windows` windows, each playing the
+    primitive policy's mode for c steps with z = the prior mean at the window's first state."""
+    def one(qp, qv):
+        def window(s, _):
+            z = P.prior(prim, s.obs)[0]
             s, _ = jax.lax.scan(lambda s, _: (env.step(s, P.decode(prim, s.obs, z)), None), s, None, length=prim.c)
             return s, None
 
-        s, _ = jax.lax.scan(window, env.restore(qp, qv, jnp.zeros(2, jnp.float32)), z_seq)
+        s, _ = jax.lax.scan(window, env.restore(qp, qv, jnp.zeros(2, jnp.float32)), None, length=windows)
         return s.obs
 
-    return jax.vmap(one)(qpos0, qvel0, zs)
-
-
-@functools.partial(jax.jit, static_argnames=("env",))
-def _replay_final_obs(qpos0, qvel0, actions, *, env):
-    """(N, obs_dim) last observations of the recorded actions (N, T, da) replayed open-loop."""
-    def one(qp, qv, a_seq):
-        s, _ = jax.lax.scan(lambda s, a: (env.step(s, a), None), env.restore(qp, qv, jnp.zeros(2, jnp.float32)), a_seq)
-        return s.obs
-
-    return jax.vmap(one)(qpos0, qvel0, actions)
+    return jax.vmap(one)(qpos0, qvel0)
 
 
 def replay_episodes(prim: P.Primitives, env, dataset, num_episodes: int, steps: int = 1000,
@@ -233,9 +222,9 @@ def replay_episodes(prim: P.Primitives, env, dataset, num_episodes: int, steps: 
     qpos0, qvel0 = jnp.asarray(data.infos["qpos"][starts]), jnp.asarray(data.infos["qvel"][starts])
     final = {
         "recorded": successor_observations(data)[rows[:, -1]],
-        "posterior": np.asarray(_episode_final_obs(prim, qpos0, qvel0, z_post, env=env, use_prior=False)),
-        "prior": np.asarray(_episode_final_obs(prim, qpos0, qvel0, z_post, env=env, use_prior=True)),
-        "replay": np.asarray(_replay_final_obs(qpos0, qvel0, jnp.asarray(act), env=env)),
+        "posterior": np.asarray(_rollout(prim, qpos0, qvel0, jnp.repeat(z_post, c, axis=1), env=env, latent=True)[1]),
+        "prior": np.asarray(_prior_final_obs(prim, qpos0, qvel0, env=env, windows=k)),
+        "replay": np.asarray(_rollout(None, qpos0, qvel0, jnp.asarray(act), env=env, latent=False)[1]),
     }
     xy = list(xy_dims)
     out: dict[str, float] = {"replay_episodes": int(n), "replay_steps": int(steps)}
