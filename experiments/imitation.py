@@ -117,13 +117,18 @@ def result_tag(method: str, suffix: str = "") -> str:
     return f"il_{method}{suffix}"
 
 
+def result_path(out_dir: str, env: str, tag: str) -> str:
+    """<out_dir>/<env>/<tag>.json: where write_results puts a results file."""
+    return os.path.join(out_dir, env, f"{tag}.json")
+
+
 def write_results(out_dir: str, env: str, method: str, payload: dict) -> str:
     """results/<env>/<method>.json, the layout experiments/offline.py writes and
     experiments/table.py reads: env, tag (= the file name), method, seeds, `final_success` (one
     success rate per seed, in [0, 1]) with its mean/std, `curves` ({'step': x values,
     'success': per-seed lists}), eval_episodes, config, command, wall_clock_s and device; the
     rest is experiment-specific."""
-    path = os.path.join(out_dir, env, f"{method}.json")
+    path = result_path(out_dir, env, method)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     success = np.asarray(payload["final_success"], float)
     payload = {"env": env, "tag": method, **payload, "final_success_mean": float(success.mean()),
@@ -484,7 +489,7 @@ _RESUME_IGNORES = ("methods", "progress", "resume")
 def finished_result(cfg: ImitationConfig, method: str) -> str | None:
     """The results file of `method` if it exists and was written with `cfg`'s settings (those in
     `_RESUME_IGNORES` aside), else None."""
-    path = os.path.join(cfg.out, dataset_env_name(cfg.env), f"{result_tag(method, cfg.tag_suffix)}.json")
+    path = result_path(cfg.out, dataset_env_name(cfg.env), result_tag(method, cfg.tag_suffix))
     try:
         with open(path) as f:
             stored = json.load(f).get("config", {})

@@ -40,6 +40,7 @@ from experiments.imitation import (
     load_dataset_for,
     make_seed_evaluator,
     parse_seeds,
+    result_path,
     write_results,
 )
 from opal_jax.errors import ConfigError
@@ -353,7 +354,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
     # the picture compares every method that has a results file for this reward and tag,
     # including those of earlier calls (methods are often run one call each)
     for method in METHODS:
-        path = os.path.join(cfg.out, env_id, f"{cfg.result_name(method)}.json")
+        path = result_path(cfg.out, env_id, cfg.result_name(method))
         if method not in results and os.path.exists(path):
             with open(path) as f:
                 results[method] = json.load(f)

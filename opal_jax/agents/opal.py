@@ -61,14 +61,14 @@ class OPALConfig:
     decoder still sees them in order). Removes the temporal order the encoder may use."""
 
     def __post_init__(self):
-        if (isinstance(self.decoder_obs_from, bool) or not isinstance(self.decoder_obs_from, int)
-                or not 0 <= self.decoder_obs_from < self.obs_dim):
-            raise ConfigError(f"OPALConfig.decoder_obs_from must be an int in [0, obs_dim={self.obs_dim}), "
-                              f"got {self.decoder_obs_from!r}")
         for name in ("obs_dim", "act_dim", "c", "latent_dim", "hidden", "gru_layers", "batch_size"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ConfigError(f"OPALConfig.{name} must be a positive int, got {v!r}")
+        if (isinstance(self.decoder_obs_from, bool) or not isinstance(self.decoder_obs_from, int)
+                or not 0 <= self.decoder_obs_from < self.obs_dim):  # after obs_dim's own check
+            raise ConfigError(f"OPALConfig.decoder_obs_from must be an int in [0, obs_dim={self.obs_dim}), "
+                              f"got {self.decoder_obs_from!r}")
         if self.action_dist not in ("clipped", "tanh"):
             raise ConfigError(f"OPALConfig.action_dist must be 'clipped' or 'tanh', got {self.action_dist!r}")
         for name in ("action_low", "action_high"):

@@ -210,6 +210,8 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         config = dataclasses.replace(config, **overrides)
     except TypeError as e:
         raise ConfigError(f"pretrain: {e}") from e
+    if config.cut_flips < -1:  # before the dataset is read
+        raise ConfigError(f"cut_flips={config.cut_flips}: -1 (off) or the steps cut before each flip (>= 0)")
     ds = _load(dataset)
     seeds = list(config.seeds)
     low, high = action_bounds(ds)
@@ -224,8 +226,6 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         val_batch = _val_batch(val_ds, cfg.c, config.val_windows)
     else:
         train_ds = ds
-    if config.cut_flips < -1:
-        raise ConfigError(f"cut_flips={config.cut_flips}: -1 (off) or the steps cut before each flip (>= 0)")
     if config.cut_flips >= 0:
         train_ds = cut_flips(train_ds, config.cut_flips)
     data = train_ds.to_device(cfg.c)
