@@ -24,15 +24,15 @@ export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
 ensure_data "$ENV"
 echo "data ready after $(( $(date +%s) - T0 )) s"
-RUN=runs/gpu/$ENV/${RUN_NAME:-opal}
+RUN_NAME=${RUN_NAME:-opal}; RUN=runs/gpu/$ENV/$RUN_NAME
 for st in $STAGES; do
   n=${st%%:*}; t=${st##*:}
   python3 -m opal_jax pretrain --dataset "$DATA" --seeds 0 --paper --batch-size 256 \
     ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} ${PRETRAIN_ARGS:-} --num-updates "$n" --time-limit "$t" --log-every 1000 \
     --eval-every 10000 --checkpoint-every 10000 --no-plots --no-progress --run-dir "$RUN" \
-    >> "runs/gpu/logs/${ENV}_${RUN_NAME:-opal}_pretrain.log" 2>&1
+    >> "runs/gpu/logs/${ENV}_${RUN_NAME}_pretrain.log" 2>&1
   done_n=$(python3 -c "import json; print(json.load(open('$RUN/summary.json'))['steps_done'])" 2>/dev/null || echo x)
-  NAME=${RUN_NAME:-opal}_u$done_n; S=runs/gpu/stages/$NAME; rm -rf "$S"; mkdir -p "$S"
+  NAME=${RUN_NAME}_u$done_n; S=runs/gpu/stages/$NAME; rm -rf "$S"; mkdir -p "$S"
   cp -r "$RUN/primitives/seed_0" "$S/primitives"; cp "$RUN"/*.csv "$RUN/summary.json" "$S/" 2>/dev/null
   echo "stage $n: reached $done_n updates after $(( $(date +%s) - T0 )) s"
   if [ "${CHECK:-1}" != 0 ]; then  # CHECK=0: no device time on the checks (run them elsewhere)
