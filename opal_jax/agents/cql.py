@@ -236,11 +236,17 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
     alpha_prime = jnp.clip(jnp.exp(state.log_alpha_prime), hp.alpha_floor, hp.alpha_prime_max)
     cql_scale = alpha_prime if cfg.lagrange else 1.0
 
+    # The data actions and the 3n proposals go through the critics in ONE apply ((1 + 3n) B
+    # rows, one matmul per layer): the update is launch-bound at batch 256, so fewer, larger
+    # kernels are faster than four applies of the same networks.
+    acts = jnp.concatenate([act[None], a_rand, a_cur, a_nxt], axis=0)  # (1 + 3n, B, da)
+    obs_rep = jnp.broadcast_to(obs, (1 + 3 * n,) + obs.shape)
+
     def critic_loss_fn(critic_params):
-        q_data = critic.apply(critic_params, obs, act)  # (nq, B)
+        q_all = critic.apply(critic_params, obs_rep, acts)  # (nq, 1 + 3n, B)
+        q_data = q_all[:, 0]  # (nq, B)
         td_loss = jnp.sum(jnp.mean(jnp.square(q_data - y), axis=-1))
-        q_of = jax.vmap(lambda a: critic.apply(critic_params, obs, a), out_axes=2)  # -> (nq, B, n)
-        q_rand, q_cur, q_nxt = q_of(a_rand), q_of(a_cur), q_of(a_nxt)
+        q_rand, q_cur, q_nxt = (jnp.swapaxes(q_all[:, 1 + i * n:1 + (i + 1) * n], 1, 2) for i in range(3))  # (nq, B, n)
         if cfg.importance_sample:
             cat = jnp.concatenate([q_rand - log_uniform, q_nxt - logp_nxt.T[None], q_cur - logp_cur.T[None]],
                                   axis=-1)

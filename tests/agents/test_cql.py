@@ -128,3 +128,40 @@ def test_bad_config_raises():
         cql.CQLConfig(obs_dim=0, action_dim=1)
     with pytest.raises(ConfigError):
         cql.CQLConfig(obs_dim=1, action_dim=1, action_scale=0.0)
+
+
+def test_update_metrics_equal_critics_evaluated_by_hand():
+    # The critics see the data actions and the 3n CQL proposals in one batched apply; each slice
+    # must be the Q-values of its own actions: re-derive the proposals from the update's key
+    # (split into pi, next, rand, cur, nxt) and evaluate the critics on each set separately.
+    import math
+
+    cfg = cql.CQLConfig(obs_dim=3, action_dim=2, actor_hidden=(16,), critic_hidden=(16,), batch_size=8,
+                        num_cql_actions=3, action_scale=2.0)
+    rng = np.random.default_rng(1)
+    B, n = 8, cfg.num_cql_actions
+    batch = to_device(Transitions(
+        observations=rng.standard_normal((B, 3)).astype(np.float32),
+        actions=rng.uniform(-1.5, 1.5, (B, 2)).astype(np.float32), rewards=rng.random(B).astype(np.float32),
+        next_observations=rng.standard_normal((B, 3)).astype(np.float32),
+        dones=np.zeros(B, np.float32), discount_sum=np.ones(B, np.float32)))
+    state = cql.init(jax.random.PRNGKey(3), cfg)
+    key = jax.random.PRNGKey(4)
+    _, m = cql.update(state, batch, key, cfg)
+
+    actor, critic = cql.networks(cfg)
+    _, _, k_rand, k_cur, k_nxt = jax.random.split(key, 5)
+    q = lambda a: critic.apply(state.critic_params, batch.observations, a)  # (nq, B)
+    a_rand = jax.random.uniform(k_rand, (n, B, 2), minval=-2.0, maxval=2.0)
+    cur = actor.apply(state.actor_params, batch.observations)
+    nxt = actor.apply(state.actor_params, batch.next_observations)
+    a_cur, lp_cur = jax.vmap(cur.sample_and_log_prob)(jax.random.split(k_cur, n))
+    a_nxt, lp_nxt = jax.vmap(nxt.sample_and_log_prob)(jax.random.split(k_nxt, n))
+    q_data = q(batch.actions)
+    q_rand, q_cur, q_nxt = (jnp.stack([q(a[i]) for i in range(n)], axis=-1) for a in (a_rand, a_cur, a_nxt))
+    np.testing.assert_allclose(m["q_data"], jnp.mean(q_data), rtol=1e-5)
+    np.testing.assert_allclose(m["q_rand"], jnp.mean(q_rand), rtol=1e-5)
+    np.testing.assert_allclose(m["q_policy"], jnp.mean(q_cur), rtol=1e-5)
+    lse = jax.nn.logsumexp(jnp.concatenate(
+        [q_rand + 2 * math.log(4.0), q_nxt - lp_nxt.T[None], q_cur - lp_cur.T[None]], axis=-1), axis=-1)
+    np.testing.assert_allclose(m["cql_gap"], jnp.mean(lse - q_data), rtol=1e-5, atol=1e-6)
