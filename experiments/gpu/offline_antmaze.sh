@@ -21,13 +21,10 @@ set -u
 ENV=${1:-antmaze-medium-diverse}
 PLAN=${2-"cql_opal:240 iql:90 cql:90 cql_opal_c1:60 bc:40"}  # "" = data (+ PRETRAIN) only
 OUT=${OUT:-runs/gpu/out}
-T0=$(date +%s)
-mkdir -p "$OUT" data runs/gpu/logs
 . experiments/gpu/setup.sh
-export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
 ensure_data "$ENV"
-echo "data ready after $(( $(date +%s) - T0 )) s"
+echo "data ready after $(since) s"
 OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
 if [ -n "${PRETRAIN:-}" ]; then
   PSEEDS=${PRETRAIN_SEEDS:-0,1,2,3}
@@ -39,7 +36,7 @@ if [ -n "${PRETRAIN:-}" ]; then
   PRIM_ARGS="--primitives $OPAL_DIR"; [ "$PSEEDS" = 0 ] && PRIM_ARGS="--primitives $OPAL_DIR/primitives/seed_0"
   tar czf "$OUT/primitives_seed0.tgz" "$OPAL_DIR/primitives/seed_0" "$OPAL_DIR"/*.csv "$OPAL_DIR"/*.json
 fi
-echo "primitives ready after $(( $(date +%s) - T0 )) s"
+echo "primitives ready after $(since) s"
 for mt in $PLAN; do
   m=${mt%%:*}; t=${mt##*:}
   case $m in bc) N=100000;; *) N=1000000;; esac
@@ -53,4 +50,4 @@ tar czf "$OUT/results.tgz" runs/gpu/results runs/gpu/logs
 find runs/gpu/"$ENV" -name "*.csv" -print0 | tar czf "$OUT/csv.tgz" --null -T -
 P=runs/gpu/$ENV/cql_opal/pretrain/primitives/seed_0
 [ -d "$P" ] && [ ! -f "$OUT/primitives_seed0.tgz" ] && tar czf "$OUT/primitives_seed0.tgz" "$P"
-echo "call took $(( $(date +%s) - T0 )) s"; ls -la "$OUT"
+echo "call took $(since) s"; ls -la "$OUT"

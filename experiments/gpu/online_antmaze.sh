@@ -15,10 +15,8 @@ set -u
 PRIM=${1:?primitives dir}
 PLAN=${2:-"sac_opal:sparse:230 sac_opal:dense:230"}
 OUT=${OUT:-runs/gpu/out}
-T0=$(date +%s)
-mkdir -p "$OUT" data runs/gpu/logs runs/gpu/results
+mkdir -p runs/gpu/results
 . experiments/gpu/setup.sh
-export PYTHONUNBUFFERED=1
 ENV=antmaze-medium-diverse; DATA=data/$ENV.hdf5
 COMMON="--env antmaze-medium --seeds 0,1,2,3 --evals 5 --eval-episodes 100 --out runs/gpu/results --no-progress"
 for job in $PLAN; do
@@ -33,7 +31,7 @@ for job in $PLAN; do
   timeout $(( t + 120 )) python3 -m opal_jax online $COMMON --reward "$reward" --methods "$methods" $ARGS \
     --time-limit "$t" $extra > "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" 2>&1
   grep -vE "warp|^\s*$" "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" | tail -4
-  echo "after $(( $(date +%s) - T0 )) s"
+  echo "after $(since) s"
   tar czf "$OUT/online.tgz" runs/gpu/results runs/gpu/logs  # after every run: a cut-off call keeps the finished ones
 done
-echo "call took $(( $(date +%s) - T0 )) s"; ls -la "$OUT"
+echo "call took $(since) s"; ls -la "$OUT"

@@ -17,13 +17,11 @@ set -u
 ENV=${1:-antmaze-medium-diverse}
 STAGES=${2:-"60000:110 130000:130 200000:130"}
 OUT=${OUT:-runs/gpu/out}
-T0=$(date +%s)
-mkdir -p "$OUT" data runs/gpu/logs runs/gpu/stages
+mkdir -p runs/gpu/stages
 . experiments/gpu/setup.sh
-export PYTHONUNBUFFERED=1
 DATA=data/$ENV.hdf5
 ensure_data "$ENV"
-echo "data ready after $(( $(date +%s) - T0 )) s"
+echo "data ready after $(since) s"
 RUN_NAME=${RUN_NAME:-opal}; RUN=runs/gpu/$ENV/$RUN_NAME
 for st in $STAGES; do
   n=${st%%:*}; t=${st##*:}
@@ -34,13 +32,13 @@ for st in $STAGES; do
   done_n=$(python3 -c "import json; print(json.load(open('$RUN/summary.json'))['steps_done'])" 2>/dev/null || echo x)
   NAME=${RUN_NAME}_u$done_n; S=runs/gpu/stages/$NAME; rm -rf "$S"; mkdir -p "$S"
   cp -r "$RUN/primitives/seed_0" "$S/primitives"; cp "$RUN"/*.csv "$RUN/summary.json" "$S/" 2>/dev/null
-  echo "stage $n: reached $done_n updates after $(( $(date +%s) - T0 )) s"
+  echo "stage $n: reached $done_n updates after $(since) s"
   if [ "${CHECK:-1}" != 0 ]; then  # CHECK=0: no device time on the checks (run them elsewhere)
     python3 -m opal_jax primitives check --primitives "$S/primitives" --dataset "$DATA" --env "${ENV%-diverse}" \
       --prior-episodes "${PRIOR_EPISODES:-100}" --out "$S/fidelity_prior.json" > "$S/check.log" 2>&1
-    tail -3 "$S/check.log"; echo "checked after $(( $(date +%s) - T0 )) s"
+    tail -3 "$S/check.log"; echo "checked after $(since) s"
   fi
   tar czf "$OUT/$NAME.tgz" -C runs/gpu/stages "$NAME"  # one file a stage: $OUT keeps 8 files, 2 folders down
 done
 tar czf "$OUT/logs.tgz" runs/gpu/logs
-echo "call took $(( $(date +%s) - T0 )) s"; du -sh "$OUT"
+echo "call took $(since) s"; du -sh "$OUT"
