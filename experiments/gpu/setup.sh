@@ -8,7 +8,7 @@
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 #     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux2014_x86_64 -d .whl \
 #     mujoco==3.17.0 mujoco-mjx==3.17.0 trimesh glfw pyopengl tyro==1.0.17 docstring-parser typeguard shtab tensorboardX
-T0=${T0:-$(date +%s)}
+T0=$(date +%s)
 since() { echo "$(( $(date +%s) - T0 ))"; }
 mkdir -p "$OUT" data runs/gpu/logs
 export PYTHONUNBUFFERED=1

@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -134,8 +135,6 @@ def test_update_metrics_equal_critics_evaluated_by_hand():
     # The critics see the data actions and the 3n CQL proposals in one batched apply; each slice
     # must be the Q-values of its own actions: re-derive the proposals from the update's key
     # (split into pi, next, rand, cur, nxt) and evaluate the critics on each set separately.
-    import math
-
     cfg = cql.CQLConfig(obs_dim=3, action_dim=2, actor_hidden=(16,), critic_hidden=(16,), batch_size=8,
                         num_cql_actions=3, action_scale=2.0)
     rng = np.random.default_rng(1)
