@@ -15,7 +15,10 @@
 # Results, logs and the training CSVs come back as tarballs in $OUT (seed 0's primitives too,
 # ~10 MB). PRETRAIN_INIT=DIR starts that pretraining from saved primitives (carried in: an earlier
 # call's primitives_seed0.tgz, unpacked) instead of random weights. PRETRAIN_CKPT: checkpoint
-# interval of that run (25000 updates). Run from the repo root on the device machine (the `run`
+# interval of that run (25000 updates). A PLAN item TAG=METHOD:SECONDS runs METHOD with
+# `--tag TAG` and the extra flags in $ARGS_TAG (results/<env>/TAG.json, run dir runs/gpu/<env>/TAG),
+# e.g. ARGS_cql_opal_r1="--reward-scale 1 --reward-shift -1" and "cql_opal_r1=cql_opal:300".
+# Run from the repo root on the device machine (the `run`
 # tool, carry=[".whl"]).
 set -u
 ENV=${1:-antmaze-medium-diverse}
@@ -38,13 +41,17 @@ if [ -n "${PRETRAIN:-}" ]; then
 fi
 echo "primitives ready after $(since) s"
 for mt in $PLAN; do
-  m=${mt%%:*}; t=${mt##*:}
+  m=${mt%%:*}; t=${mt##*:}; tag=$m; X=""
+  if [ "${m#*=}" != "$m" ]; then  # TAG=METHOD: a variant with its own results file, flags from $ARGS_<TAG>
+    tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"
+  fi
   case $m in bc) N=100000;; *) N=1000000;; esac
   case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
+  echo "[$(since) s] $tag: offline --method $m $X (limit $t s)"
   timeout $(( t + 60 )) python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 \
-    $P --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "runs/gpu/$ENV" \
-    --no-progress >> "runs/gpu/logs/${ENV}_$m.log" 2>&1
-  grep -E "^\[" "runs/gpu/logs/${ENV}_$m.log" | tail -3
+    $P $X --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "runs/gpu/$ENV" \
+    --no-progress >> "runs/gpu/logs/${ENV}_$tag.log" 2>&1
+  grep -E "^\[" "runs/gpu/logs/${ENV}_$tag.log" | tail -3
 done
 tar czf "$OUT/results.tgz" runs/gpu/results runs/gpu/logs
 find runs/gpu/"$ENV" -name "*.csv" -print0 | tar czf "$OUT/csv.tgz" --null -T -
