@@ -5,7 +5,7 @@ Two families:
 
 * `antmaze-*`: the paper's protocol sized for one GPU call (<= 9 min incl. data generation):
   OPAL at the paper's size (H = 200, 4-layer bi-GRU, c = 10, dim z = 8), CQL with the paper's
-  learning rates (policy 3e-5, Q 3e-4, primitive 3e-4) and CQL(H) with Lagrange tau = 5 for
+  learning rates (policy 3e-5, Q 3e-4, primitive 3e-4) and CQL(H) with Lagrange tau = 5 and reward r - 1 for
   CQL+OPAL; flat CQL with the public antmaze recipe (JaxCQL / Cal-QL: policy lr 1e-4,
   min-Q weight 5, Lagrange gap 0.8, max-target backup, reward 10 r - 5); IQL with its paper's
   antmaze settings (tau 0.9, beta 10, r - 1). Update counts are below the papers' 1e6 so the
@@ -34,8 +34,12 @@ _COMMON = {
         log_every=100),
 }
 
+# CQL+OPAL's reward is r - 1 per low-level step (was 10 r - 5 until 2026-12-16): on the demo's data,
+# 6 seeds on one set of primitives each, r - 1 reached 90.0 +- 7.2 % success against 73.5 +- 22.3 %
+# with 10 r - 5 (79.7 against 20.7 % at half the updates), while flat CQL did not care (37.0 against
+# 36.3 %); `bash experiments/cpu/reward_shaping.sh`, docs/RESULTS.md "Reward shaping".
 _CQL_OPAL = dict(actor_lr=3e-5, critic_lr=3e-4, cql_weight=5.0, target_gap=5.0, lagrange=True,
-                 max_target_backup=True, bc_steps=0, reward_scale=10.0, reward_shift=-5.0,
+                 max_target_backup=True, bc_steps=0, reward_scale=1.0, reward_shift=-1.0,
                  z_bound="tanh", z_mode="mean")
 _CQL = dict(actor_lr=1e-4, critic_lr=3e-4, cql_weight=5.0, target_gap=0.8, lagrange=True,
             max_target_backup=True, bc_steps=10_000, reward_scale=10.0, reward_shift=-5.0)
