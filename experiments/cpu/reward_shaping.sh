@@ -3,7 +3,9 @@
 # the demo's data (PointMaze umaze diverse, 20k transitions, seed 0), 6 seeds, the `pointmaze`
 # presets otherwise (4k offline updates, evaluations at 2k and 4k, 100 episodes per seed):
 #   bash experiments/cpu/reward_shaping.sh            # ~32 min on 2 cores
-#   ENV=pointmaze-medium-diverse bash experiments/cpu/reward_shaping.sh   # the same on another maze
+#   ENV=pointmaze-medium-diverse bash experiments/cpu/reward_shaping.sh   # another maze; with 20k
+#     transitions (45 episodes, 25 reward steps) the 10 r - 5 and 4 r - 2 CQL+OPAL arms both gave
+#     0 % on all 6 seeds (2026-12-16): too little data there to tell the shapings apart
 # The CQL+OPAL arms share one pretraining run (one set of primitives per seed, the first arm's),
 # so they differ only in the shaping. Results: results/<env>/shaping_*.json
 # (docs/RESULTS.md, "Reward shaping"). Run dirs: runs/shaping/<env>/.
