@@ -24,6 +24,10 @@ set -u
 ENV=${1:-antmaze-medium-diverse}
 PLAN=${2-"cql_opal:240 iql:90 cql:90 cql_opal_c1:60 bc:40"}  # "" = data (+ PRETRAIN) only
 OUT=${OUT:-runs/gpu/out}
+for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before any device time goes
+  m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
+    || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
+done
 . experiments/gpu/setup.sh
 DATA=data/$ENV.hdf5
 ensure_data "$ENV"
