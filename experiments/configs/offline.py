@@ -6,9 +6,9 @@ Two families:
 * `antmaze-*`: the paper's protocol sized for one GPU call (<= 9 min incl. data generation):
   OPAL at the paper's size (H = 200, 4-layer bi-GRU, c = 10, dim z = 8), CQL with the paper's
   learning rates (policy 3e-5, Q 3e-4, primitive 3e-4) and CQL(H) with Lagrange tau = 5 and
-  reward r - 1 for CQL+OPAL; flat CQL with the public antmaze recipe (JaxCQL / Cal-QL: policy lr 1e-4,
-  min-Q weight 5, Lagrange gap 0.8, max-target backup, reward 10 r - 5); IQL with its paper's
-  antmaze settings (tau 0.9, beta 10, r - 1). Update counts are below the papers' 1e6 so the
+  reward r - 1 for CQL+OPAL; flat CQL with the public antmaze recipe (JaxCQL / Cal-QL: policy
+  lr 1e-4, min-Q weight 5, Lagrange gap 0.8, max-target backup, reward 10 r - 5); IQL with its
+  paper's antmaze settings (tau 0.9, beta 10, r - 1). Update counts are below the papers' 1e6 so the
   whole pipeline fits one call; raise `--num-updates` when time allows.
 * `pointmaze-*`: a CPU-sized version (small networks, few thousand updates) for `make demo`
   and the smoke tests.
