@@ -26,7 +26,9 @@ the results file is tagged accordingly (e.g. cql_opal_z4).
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import inspect
 import json
 import math
 import os
@@ -72,13 +74,19 @@ class OfflineConfig:
     latent_dim: int | None = None
     """dim z."""
     pretrain_updates: int | None = None
+    """OPAL pretraining updates per seed (only without --primitives)."""
     pretrain_batch: int | None = None
+    """windows per pretraining update."""
     pretrain_hidden: int | None = None
+    """width H of OPAL's MLPs and GRU (paper: 200)."""
     pretrain_gru_layers: int | None = None
+    """bi-GRU layers of the encoder (paper: 4)."""
     finetune_updates: int | None = None
     """latent-BC updates of the primitive policy on D_lo (0: no fine-tuning)."""
     finetune_batch: int | None = None
+    """windows per fine-tuning update."""
     primitive_lr: float | None = None
+    """learning rate of OPAL pretraining and of the fine-tuning."""
     z_mode: str | None = None
     """'mean' or 'sample' latents for relabelling."""
     z_bound: str | None = None
@@ -88,30 +96,47 @@ class OfflineConfig:
     num_updates: int | None = None
     """offline-RL updates per seed."""
     batch_size: int | None = None
+    """transitions per offline-RL update (high-level ones for cql_opal)."""
     actor_hidden: tuple[int, ...] | None = None
+    """policy MLP widths, comma-separated."""
     critic_hidden: tuple[int, ...] | None = None
+    """Q / V MLP widths, comma-separated."""
     actor_lr: float | None = None
+    """policy learning rate."""
     critic_lr: float | None = None
+    """Q / V learning rate."""
     discount: float | None = None
     """per env step; CQL+OPAL uses discount ** c per high-level step."""
     reward_scale: float | None = None
+    """per-step reward shaping r' = scale * r + shift."""
     reward_shift: float | None = None
     """per-step reward shaping r' = scale * r + shift."""
     cql_weight: float | None = None
+    """CQL(H) weight on the gap logsumexp Q - Q(data) (the fixed alpha without --lagrange)."""
     target_gap: float | None = None
+    """Lagrange target tau of that gap (with --lagrange true)."""
     lagrange: bool | None = None
+    """true: learn alpha' so the CQL gap stays at --target-gap; false: fixed --cql-weight."""
     max_target_backup: bool | None = None
+    """back up the max over sampled next actions instead of one sample."""
     bc_steps: int | None = None
+    """CQL policy warm-up updates by behaviour cloning."""
     expectile: float | None = None
+    """IQL expectile tau of the value loss."""
     beta: float | None = None
+    """IQL inverse temperature of advantage-weighted regression."""
     eval_every: int | None = None
+    """evaluate every this many updates (and at the end)."""
     eval_episodes: int | None = None
+    """evaluation episodes per seed (D4RL protocol: 100)."""
     eval_seed: int = 12345
     """key of the evaluation episodes (the same goals for every method and seed)."""
     log_every: int | None = None
+    """updates per jitted chunk (training metrics averaged over it)."""
     run_dir: str | None = None
-    """root of checkpoints and logs; each method uses <run_dir>/<tag> (default runs/offline/<env>)."""
+    """root of checkpoints and logs; each method uses <run_dir>/<tag> (default: runs/offline/<env>)."""
     results_dir: str = "results"
+    """where <env>/<tag>.json and its plots are written."""
     tag: str | None = None
     """results file name; default: the method (+ _z<dim> when dim z != 8)."""
     time_limit: float = 0.0
@@ -124,6 +149,7 @@ class OfflineConfig:
     devices: str = "1"
     """accelerators to spread the runs over: N or 'all' (seeds first, then each batch; 1 = no mesh)."""
     progress: bool = True
+    """progress bars."""
 
 
 def _parse_bool(s: str) -> bool:
@@ -141,9 +167,25 @@ def _int_tuple(s: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
 
 
+def _field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass (what `--help` prints for its flag)."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    docs = {}
+    for field, doc in zip(body[:-1], body[1:], strict=True):
+        if (isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+                and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)):
+            docs[field.target.id] = " ".join(str(doc.value.value).split())
+    return docs
+
+
 def parse_args(argv: list[str]) -> OfflineConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax offline", description=__doc__.split("\n\n")[0])
+    docs = _field_docs(OfflineConfig)
     for f in dataclasses.fields(OfflineConfig):
+        doc = docs.get(f.name, "").replace("%", "%%")  # argparse formats help with %
+        if "default" not in doc:  # a doc that names its own default keeps it
+            default = f.default if f.default is not None else "the env/method preset"
+            doc += f" (default: {','.join(map(str, default)) if isinstance(default, tuple) else default})"
         flag = "--" + f.name.replace("_", "-")
         t = str(f.type)
         if "tuple" in t:
@@ -157,9 +199,9 @@ def parse_args(argv: list[str]) -> OfflineConfig:
         else:
             typ = str
         if f.name == "progress":
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=doc)
         else:
-            p.add_argument(flag, type=typ, default=f.default)
+            p.add_argument(flag, type=typ, default=f.default, help=doc)
     return OfflineConfig(**vars(p.parse_args(argv)))
 
 

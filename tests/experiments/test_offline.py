@@ -37,6 +37,21 @@ def test_main_reports_bad_flags_with_exit_code_2(capsys):
     assert "choose one of" in capsys.readouterr().err
 
 
+def test_help_documents_every_flag(capsys):
+    # every OfflineConfig field carries a docstring, and --help prints it with the default
+    import dataclasses
+
+    docs = offline._field_docs(offline.OfflineConfig)
+    assert set(docs) == {f.name for f in dataclasses.fields(offline.OfflineConfig)}
+    with pytest.raises(SystemExit):
+        offline.parse_args(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "IQL expectile tau of the value loss. (default: the env/method preset)" in out
+    assert "99.9% quantile" in out  # a literal % survives argparse's formatting
+    assert "--eval-seed EVAL_SEED key of the evaluation episodes" in out and "(default: 12345)" in out
+    assert "--seeds SEEDS seeds, trained together in one vmapped jit. (default: 0)" in out
+
+
 def _tiny_pointmaze_dataset(path):
     """A few short random-walk episodes in PointMaze's layout (obs xy+vel, 2-d actions)."""
     from opal_jax.data.dataset import Dataset
