@@ -26,9 +26,7 @@ the results file is tagged accordingly (e.g. cql_opal_z4).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
-import inspect
 import json
 import math
 import os
@@ -43,6 +41,7 @@ import numpy as np
 from flax import struct
 
 from experiments.configs.offline import METHODS, preset
+from opal_jax.cli import field_docs, flag_help
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.errors import ConfigError
 from opal_jax.train.sharding import shard_batch
@@ -167,25 +166,11 @@ def _int_tuple(s: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
 
 
-def _field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of a dataclass (what `--help` prints for its flag)."""
-    body = ast.parse(inspect.getsource(cls)).body[0].body
-    docs = {}
-    for field, doc in zip(body[:-1], body[1:], strict=True):
-        if (isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
-                and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)):
-            docs[field.target.id] = " ".join(str(doc.value.value).split())
-    return docs
-
-
 def parse_args(argv: list[str]) -> OfflineConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax offline", description=__doc__.split("\n\n")[0])
-    docs = _field_docs(OfflineConfig)
+    docs = field_docs(OfflineConfig)
     for f in dataclasses.fields(OfflineConfig):
-        doc = docs.get(f.name, "").replace("%", "%%")  # argparse formats help with %
-        if "default" not in doc:  # a doc that names its own default keeps it
-            default = f.default if f.default is not None else "the env/method preset"
-            doc += f" (default: {','.join(map(str, default)) if isinstance(default, tuple) else default})"
+        doc = flag_help(docs.get(f.name, ""), f.default)
         flag = "--" + f.name.replace("_", "-")
         t = str(f.type)
         if "tuple" in t:

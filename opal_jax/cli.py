@@ -4,7 +4,9 @@ commands that need no MuJoCo never import it."""
 
 from __future__ import annotations
 
+import ast
 import importlib
+import inspect
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -21,6 +23,31 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("experiments.demo", "the full CPU pipeline on the built-in default"),
     "bench": ("benchmarks.run", "speed benchmarks (docs/BENCHMARKS.md)"),
 }
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass, whitespace-collapsed: the `--help` text of
+    the argparse commands whose flags are a config dataclass's fields (tyro reads them itself)."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    docs = {}
+    for field, doc in zip(body[:-1], body[1:], strict=True):
+        if (isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+                and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)):
+            docs[field.target.id] = " ".join(str(doc.value.value).split())
+    return docs
+
+
+def flag_help(doc: str, default) -> str:
+    """argparse help for one field: its doc (a literal % escaped) + the default, unless the doc
+    names its own; a None default is 'the env/method preset', a tuple prints comma-separated."""
+    doc = doc.replace("%", "%%")
+    if "default" in doc:
+        return doc
+    if default is None:
+        default = "the env/method preset"
+    elif isinstance(default, tuple):
+        default = ",".join(map(str, default))
+    return f"{doc} (default: {default})".lstrip()
 
 
 def _usage() -> str:

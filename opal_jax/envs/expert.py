@@ -35,6 +35,7 @@ import numpy as np
 from flax import serialization
 
 from opal_jax.agents import ppo
+from opal_jax.cli import field_docs, flag_help
 from opal_jax.envs import antmaze
 from opal_jax.envs.core import EnvState, MjxEnv, wrap_for_training
 from opal_jax.errors import ConfigError
@@ -208,26 +209,48 @@ def make_maze_evaluator(maze: str, controller: Controller, num_episodes: int, ho
 
 @dataclasses.dataclass(frozen=True)
 class ExpertConfig:
+    """Flags of `python -m opal_jax expert`: PPO in the open arena, then the maze evaluation."""
+
     num_envs: int = 2048
+    """parallel arena environments."""
     unroll_length: int = 32
+    """steps per env per PPO update."""
     num_minibatches: int = 16
+    """minibatches per epoch; num_envs * unroll_length must divide by it."""
     update_epochs: int = 4
+    """SGD passes over each rollout."""
     hidden_sizes: tuple[int, ...] = (256, 256)
+    """policy and value MLP widths, comma-separated."""
     episode_length: int = 500
+    """arena episode length in steps."""
     learning_rate: float = 3e-4
+    """PPO learning rate."""
     entropy_coef: float = 1e-3
+    """weight of the entropy bonus."""
     gamma: float = 0.99
+    """discount."""
     train_seconds: float = 300.0
+    """wall-clock budget of the training (checked every --chunk updates)."""
     max_updates: int = 100000
+    """stop after this many PPO updates."""
     chunk: int = 10
+    """PPO updates per jitted call (logging, checkpoints and the clock check between them)."""
     eval_maze: str = "medium"
+    """maze of the final evaluation with the planner."""
     eval_episodes: int = 256
+    """evaluation episodes (random start and goal cells)."""
     eval_horizon: int = 1000
+    """steps per evaluation episode."""
     seed: int = 0
+    """seed of the training (the evaluation uses seed + 1)."""
     out: str = "runs/expert"
+    """run directory: train_log.csv, ckpt.msgpack, evaluation files."""
     weights: str = WEIGHTS
+    """where the trained controller is written (and read by --eval-only)."""
     results: str = RESULTS
+    """the controller's summary JSON (command, card, wall-clock, success rate)."""
     resume: str = ""
+    """an <out>/ckpt.msgpack to continue from ('': start fresh)."""
     eval_only: bool = False
     """skip training: evaluate the controller in --weights on --eval-maze (comma-separated
     mazes allowed) and write <out>/controller_eval_<maze>.json."""
@@ -235,14 +258,15 @@ class ExpertConfig:
 
 def _parse(argv) -> ExpertConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax expert", description=__doc__.splitlines()[0])
+    docs = field_docs(ExpertConfig)
     for f in dataclasses.fields(ExpertConfig):
-        flag = "--" + f.name.replace("_", "-")
+        flag, help_ = "--" + f.name.replace("_", "-"), flag_help(docs.get(f.name, ""), f.default)
         if f.name == "hidden_sizes":
-            p.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=f.default)
+            p.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=f.default, help=help_)
         elif isinstance(f.default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
         else:
-            p.add_argument(flag, type=type(f.default), default=f.default)
+            p.add_argument(flag, type=type(f.default), default=f.default, help=help_)
     return ExpertConfig(**vars(p.parse_args(argv)))
 
 

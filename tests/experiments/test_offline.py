@@ -37,12 +37,19 @@ def test_main_reports_bad_flags_with_exit_code_2(capsys):
     assert "choose one of" in capsys.readouterr().err
 
 
-def test_help_documents_every_flag(capsys):
-    # every OfflineConfig field carries a docstring, and --help prints it with the default
+@pytest.mark.parametrize("config", ["experiments.offline:OfflineConfig", "opal_jax.envs.expert:ExpertConfig"])
+def test_every_flag_of_the_argparse_commands_has_a_docstring(config):
     import dataclasses
+    import importlib
 
-    docs = offline._field_docs(offline.OfflineConfig)
-    assert set(docs) == {f.name for f in dataclasses.fields(offline.OfflineConfig)}
+    from opal_jax.cli import field_docs
+
+    module, name = config.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    assert set(field_docs(cls)) == {f.name for f in dataclasses.fields(cls)}
+
+
+def test_help_prints_each_flags_docstring_and_default(capsys):
     with pytest.raises(SystemExit):
         offline.parse_args(["--help"])
     out = " ".join(capsys.readouterr().out.split())
@@ -50,6 +57,7 @@ def test_help_documents_every_flag(capsys):
     assert "99.9% quantile" in out  # a literal % survives argparse's formatting
     assert "--eval-seed EVAL_SEED key of the evaluation episodes" in out and "(default: 12345)" in out
     assert "--seeds SEEDS seeds, trained together in one vmapped jit. (default: 0)" in out
+    assert "--tag TAG results file name; default: the method (+ _z<dim> when dim z != 8). " in out
 
 
 def _tiny_pointmaze_dataset(path):
