@@ -20,15 +20,15 @@ import time
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m opal_jax demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", default="pointmaze-umaze-diverse")
-    p.add_argument("--seeds", default="0,1")
+    p.add_argument("--env", default="pointmaze-umaze-diverse", help="environment (default: %(default)s)")
+    p.add_argument("--seeds", default="0,1", help="seeds, comma-separated (default: %(default)s)")
     p.add_argument("--num-transitions", type=int, default=None, help="default: the preset (20000)")
     p.add_argument("--dataset", default=None, help="use this file instead of generating/caching one")
-    p.add_argument("--results-dir", default="results")
-    p.add_argument("--run-dir", default=os.path.join("runs", "demo"))
-    p.add_argument("--methods", default="cql_opal,cql")
+    p.add_argument("--results-dir", default="results", help="where <env>/<method>.json go (default: %(default)s)")
+    p.add_argument("--run-dir", default=os.path.join("runs", "demo"), help="checkpoints and logs (default: %(default)s)")
+    p.add_argument("--methods", default="cql_opal,cql", help="comma-separated offline methods (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="tiny step counts (a smoke run, not a result)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
 
     from experiments import offline, table
