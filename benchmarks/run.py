@@ -454,8 +454,9 @@ def parse_args(argv: list[str]) -> BenchConfig:
     p.add_argument("--out", default=None, help="write the JSON rows here")
     p.add_argument("--batches", default=None, help="comma-separated batch sizes (default 50,4096)")
     p.add_argument("--seeds", type=int, default=8, help="vmapped runs for opal_seeds")
-    p.add_argument("--reps", type=int, default=3)
-    p.add_argument("--max-seconds", type=float, default=float("inf"))
+    p.add_argument("--reps", type=int, default=3, help="timed calls after the warm-up one; the median is reported")
+    p.add_argument("--max-seconds", type=float, default=float("inf"),
+                   help="skip the benchmarks not started within this many seconds")
     p.add_argument("--hlo-dir", default=None, help="write optimized HLO of the OPAL updates here")
     p.add_argument("--hidden", type=int, default=None, help="width H (default 200; --quick 32)")
     p.add_argument("--gru-layers", type=int, default=None, help="GRU layers (default 4; --quick 2)")

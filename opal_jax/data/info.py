@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bins", type=int, default=InfoConfig.bins, help="histogram bars")
     parser.add_argument("--max-episode-steps", type=int, default=InfoConfig.max_episode_steps,
                         help="episode length assumed when a file has no timeouts")
-    parser.add_argument("--layout", choices=["d4rl", "minari", "ogbench", "npz"], default=None)
+    parser.add_argument("--layout", choices=["d4rl", "minari", "ogbench", "npz"], default=None,
+                        help="force a layout (default: detect)")
     parser.add_argument("--json", action="store_true", help="print JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     cfg = InfoConfig(path=args.path, c=args.c, bins=args.bins,

@@ -249,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--primitives", required=True, help="saved Primitives directory")
     parser.add_argument("--dataset", required=True, help="dataset with infos/qpos and infos/qvel")
     parser.add_argument("--env", required=True, help="environment name, e.g. antmaze-medium")
-    parser.add_argument("--num-windows", type=int, default=1024)
+    parser.add_argument("--num-windows", type=int, default=1024,
+                        help="held-out windows replayed, evenly spaced (default: %(default)s)")
     parser.add_argument("--val-fraction", type=float, default=PretrainConfig.val_fraction,
                         help="pretraining's held-out fraction")
     parser.add_argument("--split-seed", type=int, default=PretrainConfig.split_seed, help="pretraining's split seed")
