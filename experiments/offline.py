@@ -91,7 +91,9 @@ class OfflineConfig:
     z_bound: str | None = None
     """'tanh': task policy tanh-bounded to [-z_scale, z_scale]; 'none': unbounded Gaussian."""
     z_scale: float | None = None
-    """bound of z; default: the 99.9% quantile of |z| over D_hi, rounded up to 0.5."""
+    """bound of z; default: the 99.9% quantile of |z| over D_hi, rounded up to 0.5, pooled over
+    the call's seeds: with one set of primitives per seed, a seed's bound (and run) then depends on
+    which seeds run beside it; pass --z-scale to give every seed the same bound whatever its companions."""
     num_updates: int | None = None
     """offline-RL updates per seed."""
     batch_size: int | None = None
