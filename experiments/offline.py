@@ -41,7 +41,7 @@ import numpy as np
 from flax import struct
 
 from experiments.configs.offline import METHODS, preset
-from opal_jax.cli import field_docs, flag_help
+from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.errors import ConfigError
 from opal_jax.train.sharding import shard_batch
@@ -153,42 +153,9 @@ class OfflineConfig:
     """progress bars."""
 
 
-def _parse_bool(s: str) -> bool:
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
-
-
-def _int_tuple(s: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in str(s).replace(" ", "").split(",") if x)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-
-
 def parse_args(argv: list[str]) -> OfflineConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax offline", description=__doc__.split("\n\n")[0])
-    docs = field_docs(OfflineConfig)
-    for f in dataclasses.fields(OfflineConfig):
-        doc = flag_help(docs.get(f.name, ""), f.default)
-        flag = "--" + f.name.replace("_", "-")
-        t = str(f.type)
-        if "tuple" in t:
-            typ = _int_tuple
-        elif "bool" in t:
-            typ = _parse_bool
-        elif "int" in t:
-            typ = int
-        elif "float" in t:
-            typ = float
-        else:
-            typ = str
-        if f.name == "progress":
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=doc)
-        else:
-            p.add_argument(flag, type=typ, default=f.default, help=doc)
+    add_dataclass_flags(p, OfflineConfig, switches=("progress",))
     return OfflineConfig(**vars(p.parse_args(argv)))
 
 

@@ -4,10 +4,14 @@ commands that need no MuJoCo never import it."""
 
 from __future__ import annotations
 
+import argparse
 import ast
+import dataclasses
 import importlib
 import inspect
 import sys
+from collections.abc import Callable
+from typing import Any
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # command: (module, help)
@@ -48,6 +52,38 @@ def flag_help(doc: str, default) -> str:
     elif isinstance(default, tuple):
         default = ",".join(map(str, default))
     return f"{doc} (default: {default})".lstrip()
+
+
+def parse_bool(s: str) -> bool:
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
+
+
+def int_tuple(s: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in str(s).replace(" ", "").split(",") if x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+
+
+def add_dataclass_flags(parser: argparse.ArgumentParser, cls: type, switches: tuple[str, ...] = (),
+                        types: dict[str, Callable[[str], Any]] | None = None) -> None:
+    """One `--field-name` flag per field of the dataclass `cls`, typed by its annotation (tuples
+    comma-separated, bools as values true/false) unless `types` names a parser for it, helped by
+    its docstring and default; fields in `switches` become `--x / --no-x`."""
+    docs = field_docs(cls)
+    for f in dataclasses.fields(cls):
+        flag, help_ = "--" + f.name.replace("_", "-"), flag_help(docs.get(f.name, ""), f.default)
+        if f.name in switches:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
+            continue
+        t = str(f.type)
+        typ = (types or {}).get(f.name) or (int_tuple if "tuple" in t else parse_bool if "bool" in t
+                                            else int if "int" in t else float if "float" in t else str)
+        parser.add_argument(flag, type=typ, default=f.default, help=help_)
 
 
 def _usage() -> str:

@@ -35,7 +35,7 @@ import numpy as np
 from flax import serialization
 
 from opal_jax.agents import ppo
-from opal_jax.cli import field_docs, flag_help
+from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs import antmaze
 from opal_jax.envs.core import EnvState, MjxEnv, wrap_for_training
 from opal_jax.errors import ConfigError
@@ -258,15 +258,8 @@ class ExpertConfig:
 
 def _parse(argv) -> ExpertConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax expert", description=__doc__.splitlines()[0])
-    docs = field_docs(ExpertConfig)
-    for f in dataclasses.fields(ExpertConfig):
-        flag, help_ = "--" + f.name.replace("_", "-"), flag_help(docs.get(f.name, ""), f.default)
-        if f.name == "hidden_sizes":
-            p.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=f.default, help=help_)
-        elif isinstance(f.default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_)
-        else:
-            p.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+    add_dataclass_flags(p, ExpertConfig, switches=("eval_only",),  # every width given, none empty
+                        types={"hidden_sizes": lambda s: tuple(int(x) for x in s.split(","))})
     return ExpertConfig(**vars(p.parse_args(argv)))
 
 
