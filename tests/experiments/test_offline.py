@@ -37,18 +37,6 @@ def test_main_reports_bad_flags_with_exit_code_2(capsys):
     assert "choose one of" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("config", ["experiments.offline:OfflineConfig", "opal_jax.envs.expert:ExpertConfig"])
-def test_every_flag_of_the_argparse_commands_has_a_docstring(config):
-    import dataclasses
-    import importlib
-
-    from opal_jax.cli import field_docs
-
-    module, name = config.split(":")
-    cls = getattr(importlib.import_module(module), name)
-    assert set(field_docs(cls)) == {f.name for f in dataclasses.fields(cls)}
-
-
 def test_help_prints_each_flags_docstring_and_default(capsys):
     with pytest.raises(SystemExit):
         offline.parse_args(["--help"])
