@@ -289,11 +289,15 @@ class RunState:
 
 
 def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLevel, StackedLowLevel, float]:
+    """D_hi / D_lo under every set of primitives. With one set per seed, seed s's sampled z
+    (`z_mode="sample"`) come from `fold_in(key, s)`, so they do not depend on which seeds run
+    beside it; one shared set uses `fold_in(key, 0)`."""
     from opal_jax.data.relabel import relabel
 
     his, los = [], []
-    for i, p in enumerate(prims):
-        d_hi, d_lo = relabel(p, ds, cfg.c, cfg.discount, cfg.z_mode, jax.random.fold_in(key, i))
+    keys = list(cfg.seeds) if len(prims) == len(cfg.seeds) else list(range(len(prims)))
+    for p, k in zip(prims, keys, strict=True):
+        d_hi, d_lo = relabel(p, ds, cfg.c, cfg.discount, cfg.z_mode, jax.random.fold_in(key, int(k)))
         his.append(d_hi)
         los.append(d_lo)
     z = np.stack([h.actions for h in his])

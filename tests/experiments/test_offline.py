@@ -132,3 +132,30 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
     assert [c["updates_reached"] for c in done["calls"]] == [10, 40]  # both calls on record
     assert done["wall_clock_s_total"] == pytest.approx(sum(c["wall_clock_s"] for c in done["calls"]))
     assert "| bc | cpu" in table.render(res) and "| 40 | 2 |" in table.render(res)
+
+
+def test_relabel_all_samples_each_seeds_z_from_its_own_seed():
+    """With z_mode="sample" and one set of primitives per seed, seed 3's D_hi is the same whether
+    it runs alone or beside seed 1 (its key is folded with the seed, not with its list position)."""
+    import jax
+
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.data.dataset import Dataset
+    from opal_jax.primitives import Primitives
+
+    rng = np.random.default_rng(0)
+    eps = [{"observations": rng.normal(size=(12, 4)).astype(np.float32),
+            "actions": rng.uniform(-1, 1, (12, 2)).astype(np.float32),
+            "rewards": np.zeros(12, np.float32), "terminals": np.zeros(12, bool),
+            "timeouts": np.arange(12) == 11} for _ in range(2)]
+    ds = Dataset.from_episodes(eps)
+    ocfg = OPALConfig(obs_dim=4, act_dim=2, c=4, latent_dim=2, hidden=8, gru_layers=1)
+    prim = {s: Primitives(params=init_params(jax.random.PRNGKey(s), ocfg), config=ocfg) for s in (1, 3)}
+    key = jax.random.PRNGKey(7)
+    cfg = lambda seeds: offline.OfflineConfig(seeds=seeds, c=4, latent_dim=2, z_mode="sample", z_scale=2.0,
+                                                  discount=0.99)
+    solo, _, _ = offline.relabel_all([prim[3]], ds, cfg((3,)), key)
+    pair, _, _ = offline.relabel_all([prim[1], prim[3]], ds, cfg((1, 3)), key)
+    np.testing.assert_array_equal(np.asarray(pair.z[1]), np.asarray(solo.z[0]))
+    # and the samples are samples: seed 1 and seed 3 (different encoders, different keys) differ
+    assert not np.allclose(np.asarray(pair.z[0]), np.asarray(pair.z[1]))
