@@ -33,6 +33,7 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -91,9 +92,8 @@ class OfflineConfig:
     z_bound: str | None = None
     """'tanh': task policy tanh-bounded to [-z_scale, z_scale]; 'none': unbounded Gaussian."""
     z_scale: float | None = None
-    """bound of z; default: the 99.9% quantile of |z| over D_hi, rounded up to 0.5, pooled over
-    the call's seeds: with one set of primitives per seed, a seed's bound (and run) then depends on
-    which seeds run beside it; pass --z-scale to give every seed the same bound whatever its companions."""
+    """bound of z for every seed; default: per set of primitives, the 99.9% quantile of |z| over
+    its D_hi, rounded up to 0.5 (one bound per seed with per-seed primitives)."""
     num_updates: int | None = None
     """offline-RL updates per seed."""
     batch_size: int | None = None
@@ -288,10 +288,11 @@ class RunState:
     learner: Any
 
 
-def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLevel, StackedLowLevel, float]:
-    """D_hi / D_lo under every set of primitives. With one set per seed, seed s's sampled z
-    (`z_mode="sample"`) come from `fold_in(key, s)`, so they do not depend on which seeds run
-    beside it; one shared set uses `fold_in(key, 0)`."""
+def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLevel, StackedLowLevel, list[float]]:
+    """D_hi / D_lo under every set of primitives, and each set's bound of z (`--z-scale`, or the
+    99.9 % quantile of its own |z| rounded up to 0.5). With one set per seed nothing of seed s's
+    depends on which seeds run beside it: its sampled z (`z_mode="sample"`) come from
+    `fold_in(key, s)` and its bound from its own latents. One shared set uses `fold_in(key, 0)`."""
     from opal_jax.data.relabel import relabel
 
     his, los = [], []
@@ -302,16 +303,16 @@ def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLe
         los.append(d_lo)
     z = np.stack([h.actions for h in his])
     if cfg.z_scale is not None:
-        z_scale = float(cfg.z_scale)
+        z_scales = [float(cfg.z_scale)] * len(his)
     else:
-        z_scale = max(0.5, math.ceil(2 * float(np.quantile(np.abs(z), 0.999))) / 2)
+        z_scales = [max(0.5, math.ceil(2 * float(np.quantile(np.abs(zi), 0.999))) / 2) for zi in z]
     h = his[0]
     hi = StackedHighLevel(jnp.asarray(h.observations), jnp.asarray(z), jnp.asarray(h.rewards),
                           jnp.asarray(h.next_observations), jnp.asarray(h.dones), jnp.asarray(h.discount_sum))
     lo0 = los[0]
     lo = StackedLowLevel(jnp.asarray(lo0.observations), jnp.asarray(lo0.actions), jnp.asarray(lo0.index),
                          jnp.asarray(lo0.mask), jnp.asarray(z))
-    return hi, lo, z_scale
+    return hi, lo, z_scales
 
 
 def _stack(trees):
@@ -352,24 +353,29 @@ def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_
 
 # --------------------------------------------------------------------------- learners
 
-def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: bool, z_scale: float = 1.0):
-    """-> (init_fn(key), update_fn(state, batch, key), actor_params(state), act(actor_params, obs)),
-    and the learner's static config, for the chosen method."""
+def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: bool,
+                  z_scales: Sequence[float] = (1.0,)):
+    """-> (init_fn(key, data_index), update_fn(state, batch, key), policy_params(state),
+    act(policy_params, obs)), and the learner's static config and hyperparameters, for the chosen
+    method. CQL+OPAL's task policy is bounded by `z_scales[data_index]`: each set of primitives
+    has its own latent box."""
     from opal_jax.agents import bc, cql, iql
 
     if cfg.method in ("cql", "cql_opal", "cql_opal_c1"):
         squash = (not latent) or cfg.z_bound == "tanh"
         lcfg = cql.CQLConfig(obs_dim=obs_dim, action_dim=action_dim, actor_hidden=tuple(cfg.actor_hidden),
-                             critic_hidden=tuple(cfg.critic_hidden), squash=squash,
-                             action_scale=float(z_scale if latent else 1.0), batch_size=int(cfg.batch_size),
+                             critic_hidden=tuple(cfg.critic_hidden), squash=squash, batch_size=int(cfg.batch_size),
                              lagrange=bool(cfg.lagrange), max_target_backup=bool(cfg.max_target_backup),
                              bc_steps=int(cfg.bc_steps or 0))
         hp = cql.CQLHparams(actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
                             discount=cfg.discount ** (cfg.c if latent else 1), cql_weight=cfg.cql_weight,
                             target_gap=cfg.target_gap, reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
         actor, _ = cql.networks(lcfg)
-        return (lambda key: cql.init(key, lcfg, hp), lambda s, b, k: cql.update(s, b, k, lcfg),
-                lambda s: s.actor_params, lambda p, o: actor.apply(p, o).mode(), lcfg, hp)
+        scales = jnp.asarray(z_scales if latent else (1.0,), jnp.float32)
+        return (lambda key, i: cql.init(key, lcfg, hp.replace(action_scale=scales[i])),
+                lambda s, b, k: cql.update(s, b, k, lcfg),
+                lambda s: (s.actor_params, s.hparams.action_scale),
+                lambda p, o: cql.policy(actor, p[0], o, p[1]).mode(), lcfg, hp)
     if cfg.method == "iql":
         lcfg = iql.IQLConfig(obs_dim=obs_dim, action_dim=action_dim, actor_hidden=tuple(cfg.actor_hidden),
                              critic_hidden=tuple(cfg.critic_hidden), batch_size=int(cfg.batch_size),
@@ -378,14 +384,14 @@ def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: 
                             discount=cfg.discount, expectile=cfg.expectile, beta=cfg.beta,
                             reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
         actor, _, _ = iql.networks(lcfg)
-        return (lambda key: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
+        return (lambda key, i: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
                 lambda s: s.actor_params, lambda p, o: jnp.clip(actor.apply(p, o).mode(), -1.0, 1.0), lcfg, hp)
     if cfg.method == "bc":
         lcfg = bc.BCConfig(obs_dim=obs_dim, action_dim=action_dim, hidden=tuple(cfg.actor_hidden),
                            batch_size=int(cfg.batch_size))
         hp = bc.BCHparams(lr=cfg.actor_lr)
         net = bc.policy_net(lcfg)
-        return (lambda key: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
+        return (lambda key, i: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
                 lambda s: s.params, lambda p, o: net.apply(p, o).mode(), lcfg, hp)
     raise ConfigError(f"unknown method {cfg.method!r}")
 
@@ -523,16 +529,16 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         prims = get_primitives(cfg, ds, run_dir)
         timings["pretrain_s"] = time.time() - t0
         t0 = time.time()
-        hi, lo, z_scale = relabel_all(prims, ds, cfg, jax.random.PRNGKey(cfg.data_seed + 7))
+        hi, lo, z_scales = relabel_all(prims, ds, cfg, jax.random.PRNGKey(cfg.data_seed + 7))
         timings["relabel_s"] = time.time() - t0
-        print(f"[offline] D_hi: {hi.observations.shape[0]} windows of c={cfg.c}, z_scale={z_scale}, "
+        print(f"[offline] D_hi: {hi.observations.shape[0]} windows of c={cfg.c}, z_scale={z_scales}, "
               f"{int(np.sum(np.asarray(hi.dones)))} end at a terminal ({timings['relabel_s']:.0f} s)")
         t0 = time.time()
         decoders = finetune_decoders(prims, lo, cfg, run_dir, seeds)
         timings["finetune_s"] = time.time() - t0
         del lo
         init_one, update_fn, actor_of, act, lcfg, hp = build_learner(
-            cfg, ds.obs_dim, cfg.latent_dim, latent=True, z_scale=z_scale)
+            cfg, ds.obs_dim, cfg.latent_dim, latent=True, z_scales=z_scales)
         data = hi
         step_fn = stacked_step_fn(update_fn, int(cfg.batch_size))
         S = hi.z.shape[0]
@@ -540,7 +546,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         from opal_jax.envs.hierarchical import HierarchicalParams
 
         eval_params = lambda state: HierarchicalParams(task=actor_of(state.learner), primitive=decoders)
-        extra.update(z_scale=z_scale, num_windows=int(hi.observations.shape[0]),
+        extra.update(z_scale=[z_scales[i % len(z_scales)] for i in range(n)], num_windows=int(hi.observations.shape[0]),
                      high_level_discount=float(cfg.discount ** cfg.c),
                      primitives=cfg.primitives or os.path.join(run_dir, "pretrain"),
                      primitive_config=dataclasses.asdict(prims[0].config))
@@ -554,7 +560,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         extra.update(num_transitions_used=int(data.observations.shape[0]))
 
     def init_fn(key, data_index):
-        return RunState(data_index=data_index, learner=init_one(key))
+        return RunState(data_index=data_index, learner=init_one(key, data_index))
 
     eval_log: dict[int, dict] = {}
     eval_seconds: list[float] = []
@@ -605,7 +611,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "curves": curves,
         "config": dataclasses.asdict(cfg),
         "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(lcfg).items()},
-        "learner_hparams": {k: float(v) for k, v in dataclasses.asdict(hp).items()},
+        "learner_hparams": {**{k: float(v) for k, v in dataclasses.asdict(hp).items()},
+                            **({"action_scale": extra["z_scale"]} if latent else {})},  # per seed
         "reward_shaping": f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" if cfg.method != "bc" else None,
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
         "wall_clock_s": wall, "timings": timings, "device": device_name(),

@@ -5,9 +5,10 @@ One learner serves both uses in the paper:
 * **flat CQL** on raw actions in [-1, 1] (`squash=True`, `action_scale=1`), discount gamma;
 * **CQL+OPAL** on latent actions z (the `D_hi` transitions of `opal_jax.data.relabel`): the
   "action" is z, the discount is gamma^c (set `hparams.discount`), and the task policy is either
-  a tanh-Gaussian bounded to [-z_scale, z_scale] (`squash=True, action_scale=z_scale`) or an
-  unbounded Gaussian (`squash=False`); random actions of the CQL regulariser are uniform in the
-  box [-action_scale, action_scale] in both cases.
+  a tanh-Gaussian bounded to [-z_scale, z_scale] (`squash=True`, `hparams.action_scale=z_scale`)
+  or an unbounded Gaussian (`squash=False`); random actions of the CQL regulariser are uniform in
+  the box [-action_scale, action_scale] in both cases. The bound is a hyperparameter leaf, so
+  seeds whose encoders have different latent ranges train in one vmapped jit, each in its own box.
 
 Pieces (names as in the CQL paper / its public JAX code):
   actor    SAC tanh-Gaussian policy; loss  temp * log pi(a|s) - min_i Q_i(s, a),  a ~ pi
@@ -39,7 +40,7 @@ from flax import struct
 from opal_jax.agents.common import init_fn_with_hparams, transition_step_fn
 from opal_jax.data.relabel import Transitions
 from opal_jax.errors import ConfigError
-from opal_jax.nets.actors import GaussianActor
+from opal_jax.nets.actors import GaussianActor, PolicyDist
 from opal_jax.nets.critics import QEnsemble
 
 
@@ -58,9 +59,8 @@ class CQLConfig:
     num_qs: int = 2
     """Number of Q networks (twin Q)."""
     squash: bool = True
-    """tanh-squashed policy bounded to [-action_scale, action_scale]; False: unbounded Gaussian."""
-    action_scale: float = 1.0
-    """Bound of the action box (1 for raw actions, z_scale for latents)."""
+    """tanh-squashed policy bounded to [-action_scale, action_scale] (`CQLHparams.action_scale`);
+    False: unbounded Gaussian."""
     batch_size: int = 256
     """Transitions per update."""
     num_cql_actions: int = 10
@@ -83,8 +83,6 @@ class CQLConfig:
     def __post_init__(self):
         if self.obs_dim < 1 or self.action_dim < 1:
             raise ConfigError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim}, {self.action_dim}")
-        if self.action_scale <= 0:
-            raise ConfigError(f"action_scale must be > 0, got {self.action_scale}")
         if self.batch_size < 1 or self.num_cql_actions < 1 or self.num_qs < 1:
             raise ConfigError("batch_size, num_cql_actions and num_qs must be >= 1")
 
@@ -115,6 +113,8 @@ class CQLHparams:
     reward_scale: float = 1.0
     reward_shift: float = 0.0
     """Per-step reward shaping r' = scale * r + shift (antmaze practice: 10, -5 or 1, -1)."""
+    action_scale: float = 1.0
+    """Bound of the action box (1 for raw actions, z_scale for latents); must be > 0."""
 
 
 @struct.dataclass
@@ -133,9 +133,14 @@ class CQLState:
 
 
 def networks(cfg: CQLConfig) -> tuple[GaussianActor, QEnsemble]:
-    actor = GaussianActor(cfg.action_dim, tuple(cfg.actor_hidden), squash=cfg.squash,
-                          action_scale=float(cfg.action_scale))
+    """The actor (unit bound: `policy` applies `hparams.action_scale`) and the twin critics."""
+    actor = GaussianActor(cfg.action_dim, tuple(cfg.actor_hidden), squash=cfg.squash)
     return actor, QEnsemble(tuple(cfg.critic_hidden), cfg.num_qs)
+
+
+def policy(actor: GaussianActor, actor_params, obs: jax.Array, action_scale) -> PolicyDist:
+    """pi(a|s) in the box [-action_scale, action_scale] (`action_scale` may be traced)."""
+    return actor.apply(actor_params, obs).replace(scale=action_scale)
 
 
 def _adam() -> optax.GradientTransformation:
@@ -151,6 +156,8 @@ def _with_lr(opt_state, lr):
 
 def init(key: jax.Array, cfg: CQLConfig, hparams: CQLHparams | None = None) -> CQLState:
     hparams = CQLHparams() if hparams is None else hparams
+    if isinstance(hparams.action_scale, (int, float)) and not hparams.action_scale > 0:
+        raise ConfigError(f"CQLHparams.action_scale must be > 0, got {hparams.action_scale}")
     actor, critic = networks(cfg)
     k_a, k_c = jax.random.split(key)
     obs = jnp.zeros((1, cfg.obs_dim), jnp.float32)
@@ -193,7 +200,7 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
 
     # --- actor and temperature -------------------------------------------------------------
     def actor_loss_fn(actor_params):
-        dist = actor.apply(actor_params, obs)
+        dist = policy(actor, actor_params, obs, hp.action_scale)
         a_pi, logp = dist.sample_and_log_prob(k_pi)
         q_pi = _q_min(critic, state.critic_params, obs, a_pi)
         objective = jnp.where(state.step < cfg.bc_steps, dist.log_prob(act), q_pi)
@@ -209,7 +216,7 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
         temp_grad = jnp.zeros_like(temp_grad)
 
     # --- TD target ---------------------------------------------------------------------------
-    next_dist = actor.apply(state.actor_params, next_obs)
+    next_dist = policy(actor, state.actor_params, next_obs, hp.action_scale)
     if cfg.max_target_backup:
         keys = jax.random.split(k_next, n)
         a_next, logp_next = jax.vmap(next_dist.sample_and_log_prob)(keys)  # (n, B, da), (n, B)
@@ -226,11 +233,11 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
     y = jax.lax.stop_gradient(rewards + (1.0 - batch.dones) * hp.discount * q_target)
 
     # --- CQL(H) proposal actions (no gradient to the actor) ----------------------------------
-    cur_dist = actor.apply(state.actor_params, obs)
+    cur_dist = policy(actor, state.actor_params, obs, hp.action_scale)
     a_cur, logp_cur = jax.vmap(cur_dist.sample_and_log_prob)(jax.random.split(k_cur, n))  # (n,B,da)
     a_nxt, logp_nxt = jax.vmap(next_dist.sample_and_log_prob)(jax.random.split(k_nxt, n))
-    a_rand = jax.random.uniform(k_rand, (n, B, da), minval=-cfg.action_scale, maxval=cfg.action_scale)
-    log_uniform = -da * math.log(2.0 * cfg.action_scale)
+    a_rand = jax.random.uniform(k_rand, (n, B, da), minval=-hp.action_scale, maxval=hp.action_scale)
+    log_uniform = -da * jnp.log(2.0 * hp.action_scale)
     a_cur, a_nxt = jax.lax.stop_gradient(a_cur), jax.lax.stop_gradient(a_nxt)
     logp_cur, logp_nxt = jax.lax.stop_gradient(logp_cur), jax.lax.stop_gradient(logp_nxt)
     alpha_prime = jnp.clip(jnp.exp(state.log_alpha_prime), hp.alpha_floor, hp.alpha_prime_max)
@@ -316,7 +323,7 @@ def policy_fn(cfg: CQLConfig, deterministic: bool = True) -> Callable:
     actor, _ = networks(cfg)
 
     def act(state: CQLState, obs: jnp.ndarray, key: jax.Array) -> jnp.ndarray:
-        dist = actor.apply(state.actor_params, obs)
+        dist = policy(actor, state.actor_params, obs, state.hparams.action_scale)
         return dist.mode() if deterministic else dist.sample(key)
 
     return act

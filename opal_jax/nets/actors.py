@@ -12,7 +12,6 @@ One module covers every policy the offline learners need, chosen by static field
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -31,13 +30,14 @@ class PolicyDist:
     mean: jnp.ndarray
     log_std: jnp.ndarray
     squash: bool = struct.field(pytree_node=False, default=True)
-    scale: float = struct.field(pytree_node=False, default=1.0)
+    scale: float | jnp.ndarray = 1.0
+    """The bound (a leaf, so it may be traced: CQL+OPAL vmaps seeds with their own z bound)."""
 
     def _base(self):
         return TanhGaussian(self.mean, self.log_std) if self.squash else DiagGaussian(self.mean, self.log_std)
 
-    def _log_scale(self) -> float:
-        return self.mean.shape[-1] * math.log(self.scale)
+    def _log_scale(self) -> jnp.ndarray:
+        return self.mean.shape[-1] * jnp.log(self.scale)
 
     def sample_and_log_prob(self, key: jax.Array) -> tuple[jnp.ndarray, jnp.ndarray]:
         a, lp = self._base().sample_and_log_prob(key)

@@ -93,8 +93,8 @@ def test_vmapped_seed_equals_solo_run_latent_cql():
     from opal_jax.train.loop import TrainConfig, train, unstack
 
     cfg = cql.CQLConfig(obs_dim=3, action_dim=2, actor_hidden=(16,), critic_hidden=(16,), batch_size=8,
-                        num_cql_actions=4, squash=False, action_scale=3.0, max_target_backup=True, bc_steps=3)
-    hp = cql.CQLHparams(discount=0.99 ** 10, reward_scale=1.0, reward_shift=-1.0)
+                        num_cql_actions=4, squash=False, max_target_backup=True, bc_steps=3)
+    hp = cql.CQLHparams(discount=0.99 ** 10, reward_scale=1.0, reward_shift=-1.0, action_scale=3.0)
     n = 64
     rng = np.random.default_rng(0)
     data = to_device(Transitions(
@@ -128,7 +128,7 @@ def test_bad_config_raises():
     with pytest.raises(ConfigError):
         cql.CQLConfig(obs_dim=0, action_dim=1)
     with pytest.raises(ConfigError):
-        cql.CQLConfig(obs_dim=1, action_dim=1, action_scale=0.0)
+        cql.init(jax.random.PRNGKey(0), cql.CQLConfig(obs_dim=1, action_dim=1), cql.CQLHparams(action_scale=0.0))
 
 
 def test_update_metrics_equal_critics_evaluated_by_hand():
@@ -136,7 +136,7 @@ def test_update_metrics_equal_critics_evaluated_by_hand():
     # must be the Q-values of its own actions: re-derive the proposals from the update's key
     # (split into pi, next, rand, cur, nxt) and evaluate the critics on each set separately.
     cfg = cql.CQLConfig(obs_dim=3, action_dim=2, actor_hidden=(16,), critic_hidden=(16,), batch_size=8,
-                        num_cql_actions=3, action_scale=2.0)
+                        num_cql_actions=3)
     rng = np.random.default_rng(1)
     B, n = 8, cfg.num_cql_actions
     batch = to_device(Transitions(
@@ -144,7 +144,7 @@ def test_update_metrics_equal_critics_evaluated_by_hand():
         actions=rng.uniform(-1.5, 1.5, (B, 2)).astype(np.float32), rewards=rng.random(B).astype(np.float32),
         next_observations=rng.standard_normal((B, 3)).astype(np.float32),
         dones=np.zeros(B, np.float32), discount_sum=np.ones(B, np.float32)))
-    state = cql.init(jax.random.PRNGKey(3), cfg)
+    state = cql.init(jax.random.PRNGKey(3), cfg, cql.CQLHparams(action_scale=2.0))
     key = jax.random.PRNGKey(4)
     _, m = cql.update(state, batch, key, cfg)
 
@@ -152,8 +152,8 @@ def test_update_metrics_equal_critics_evaluated_by_hand():
     _, _, k_rand, k_cur, k_nxt = jax.random.split(key, 5)
     q = lambda a: critic.apply(state.critic_params, batch.observations, a)  # (nq, B)
     a_rand = jax.random.uniform(k_rand, (n, B, 2), minval=-2.0, maxval=2.0)
-    cur = actor.apply(state.actor_params, batch.observations)
-    nxt = actor.apply(state.actor_params, batch.next_observations)
+    cur = actor.apply(state.actor_params, batch.observations).replace(scale=2.0)  # the [-2, 2]^2 box
+    nxt = actor.apply(state.actor_params, batch.next_observations).replace(scale=2.0)
     a_cur, lp_cur = jax.vmap(cur.sample_and_log_prob)(jax.random.split(k_cur, n))
     a_nxt, lp_nxt = jax.vmap(nxt.sample_and_log_prob)(jax.random.split(k_nxt, n))
     q_data = q(batch.actions)

@@ -1,8 +1,10 @@
 """`python -m opal_jax offline` and `table`: flag resolution, and CLI smoke runs as a user types them."""
 
+import dataclasses
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -137,8 +139,6 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
 def test_relabel_all_samples_each_seeds_z_from_its_own_seed():
     """With z_mode="sample" and one set of primitives per seed, seed 3's D_hi is the same whether
     it runs alone or beside seed 1 (its key is folded with the seed, not with its list position)."""
-    import jax
-
     from opal_jax.agents.opal import OPALConfig, init_params
     from opal_jax.data.dataset import Dataset
     from opal_jax.primitives import Primitives
@@ -159,3 +159,63 @@ def test_relabel_all_samples_each_seeds_z_from_its_own_seed():
     np.testing.assert_array_equal(np.asarray(pair.z[1]), np.asarray(solo.z[0]))
     # and the samples are samples: seed 1 and seed 3 (different encoders, different keys) differ
     assert not np.allclose(np.asarray(pair.z[0]), np.asarray(pair.z[1]))
+
+
+def test_each_set_of_primitives_gets_its_own_z_bound(monkeypatch):
+    """The default --z-scale is per set of primitives (the 99.9 % quantile of its own |z|, rounded
+    up to 0.5), so a seed's bound does not depend on its companions; --z-scale sets every bound."""
+    from types import SimpleNamespace
+
+    import opal_jax.data.relabel as R
+
+    rng = np.random.default_rng(0)
+    M = 2000
+
+    def fake_relabel(prim, ds, c, discount, z_mode, key):  # prim = the half-width of its latents
+        z = rng.uniform(-prim, prim, (M, 2)).astype(np.float32)
+        hi = SimpleNamespace(observations=np.zeros((M, 3), np.float32), actions=z, rewards=np.zeros(M),
+                             next_observations=np.zeros((M, 3)), dones=np.zeros(M), discount_sum=np.ones(M))
+        lo = SimpleNamespace(observations=np.zeros((M, 3)), actions=np.zeros((M, 2)),
+                             index=np.zeros((M, 4), int), mask=np.ones((M, 4)))
+        return hi, lo
+
+    monkeypatch.setattr(R, "relabel", fake_relabel)
+    cfg = offline.OfflineConfig(seeds=(1, 3), c=4, latent_dim=2, discount=0.99)
+    key = jax.random.PRNGKey(0)
+    assert offline.relabel_all([3.7, 0.8], None, cfg, key)[2] == [4.0, 1.0]  # pooled would be [4, 4]
+    assert offline.relabel_all([0.8], None, dataclasses.replace(cfg, seeds=(3,)), key)[2] == [1.0]
+    assert offline.relabel_all([3.7, 0.8], None, dataclasses.replace(cfg, z_scale=2.5), key)[2] == [2.5, 2.5]
+
+
+def test_cql_opal_seed_with_its_own_bound_in_a_vmap_equals_its_solo_run():
+    """Two seeds with latent bounds 4 and 1 in one vmapped init + update: seed 1's state and its
+    policy's actions equal seed 1 built alone with bound 1; each policy stays inside its own box."""
+
+    import jax.numpy as jnp
+
+    from opal_jax.data.relabel import Transitions
+
+    cfg = offline.resolve(offline.parse_args(["--method", "cql_opal", "--actor-hidden", "8", "--critic-hidden", "8",
+                                              "--batch-size", "16", "--latent-dim", "2"]))
+    init_p, update_p, params_of, act, _, _ = offline.build_learner(cfg, 3, 2, latent=True, z_scales=[4.0, 1.0])
+    init_s, update_s, params_of_s, act_s, _, _ = offline.build_learner(cfg, 3, 2, latent=True, z_scales=[1.0])
+    rng = np.random.default_rng(0)
+    B = 16
+    batch = Transitions(observations=jnp.asarray(rng.normal(size=(B, 3)), jnp.float32),
+                        actions=jnp.asarray(rng.uniform(-1, 1, (B, 2)), jnp.float32),
+                        rewards=jnp.asarray(rng.random(B), jnp.float32),
+                        next_observations=jnp.asarray(rng.normal(size=(B, 3)), jnp.float32),
+                        dones=jnp.zeros(B), discount_sum=jnp.full(B, 3.0))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    many = jax.vmap(init_p)(keys, jnp.arange(2))
+    solo = init_s(keys[1], 0)
+    np.testing.assert_allclose(np.asarray(many.hparams.action_scale), [4.0, 1.0])
+    k = jax.random.PRNGKey(5)
+    many, _ = jax.vmap(update_p, in_axes=(0, None, None))(many, batch, k)
+    solo, _ = update_s(solo, batch, k)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a[1], b, rtol=1e-5, atol=1e-6), many, solo)
+    obs = jnp.asarray(rng.normal(size=(50, 3)) * 30, jnp.float32)  # far out: the tanh saturates
+    a_many = jax.vmap(lambda p: act(p, obs))(jax.vmap(params_of)(many))
+    np.testing.assert_allclose(a_many[1], act_s(params_of_s(solo), obs), rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(a_many[1]))) <= 1.0 and float(jnp.max(jnp.abs(a_many[0]))) <= 4.0
+    assert float(jnp.max(jnp.abs(a_many[0]))) > 1.0  # seed 0's box really is wider
