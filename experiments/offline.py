@@ -229,12 +229,17 @@ def load_or_generate(cfg: OfflineConfig):
     return ds, meta
 
 
+def shared_primitives(cfg: OfflineConfig) -> bool:
+    """--primitives names one saved set, shared by every seed (else: one set per seed)."""
+    return bool(cfg.primitives) and os.path.exists(os.path.join(cfg.primitives, "config.json"))
+
+
 def get_primitives(cfg: OfflineConfig, ds, run_dir: str) -> list:
     """One Primitives per seed (or a single shared one when --primitives names one)."""
     from opal_jax.primitives import Primitives
 
     if cfg.primitives:
-        if os.path.exists(os.path.join(cfg.primitives, "config.json")):
+        if shared_primitives(cfg):
             prims = [Primitives.load(cfg.primitives)]
         else:
             prims = []
@@ -292,11 +297,12 @@ def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLe
     """D_hi / D_lo under every set of primitives, and each set's bound of z (`--z-scale`, or the
     99.9 % quantile of its own |z| rounded up to 0.5). With one set per seed nothing of seed s's
     depends on which seeds run beside it: its sampled z (`z_mode="sample"`) come from
-    `fold_in(key, s)` and its bound from its own latents. One shared set uses `fold_in(key, 0)`."""
+    `fold_in(key, s)` and its bound from its own latents. One shared set (`shared_primitives`)
+    uses `fold_in(key, 0)`, however many seeds share it."""
     from opal_jax.data.relabel import relabel
 
     his, los = [], []
-    keys = list(cfg.seeds) if len(prims) == len(cfg.seeds) else list(range(len(prims)))
+    keys = [0] if shared_primitives(cfg) else list(cfg.seeds)
     for p, k in zip(prims, keys, strict=True):
         d_hi, d_lo = relabel(p, ds, cfg.c, cfg.discount, cfg.z_mode, jax.random.fold_in(key, int(k)))
         his.append(d_hi)

@@ -136,9 +136,10 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
     assert "| bc | cpu" in table.render(res) and "| 40 | 2 |" in table.render(res)
 
 
-def test_relabel_all_samples_each_seeds_z_from_its_own_seed():
+def test_relabel_all_samples_each_seeds_z_from_its_own_seed(tmp_path):
     """With z_mode="sample" and one set of primitives per seed, seed 3's D_hi is the same whether
-    it runs alone or beside seed 1 (its key is folded with the seed, not with its list position)."""
+    it runs alone or beside seed 1 (its key is folded with the seed, not with its list position);
+    a shared set gives the same D_hi whatever the number of seeds."""
     from opal_jax.agents.opal import OPALConfig, init_params
     from opal_jax.data.dataset import Dataset
     from opal_jax.primitives import Primitives
@@ -152,13 +153,18 @@ def test_relabel_all_samples_each_seeds_z_from_its_own_seed():
     ocfg = OPALConfig(obs_dim=4, act_dim=2, c=4, latent_dim=2, hidden=8, gru_layers=1)
     prim = {s: Primitives(params=init_params(jax.random.PRNGKey(s), ocfg), config=ocfg) for s in (1, 3)}
     key = jax.random.PRNGKey(7)
-    cfg = lambda seeds: offline.OfflineConfig(seeds=seeds, c=4, latent_dim=2, z_mode="sample", z_scale=2.0,
-                                                  discount=0.99)
+    cfg = lambda seeds, **kw: offline.OfflineConfig(seeds=seeds, c=4, latent_dim=2, z_mode="sample", z_scale=2.0,
+                                                    discount=0.99, **kw)
     solo, _, _ = offline.relabel_all([prim[3]], ds, cfg((3,)), key)
     pair, _, _ = offline.relabel_all([prim[1], prim[3]], ds, cfg((1, 3)), key)
     np.testing.assert_array_equal(np.asarray(pair.z[1]), np.asarray(solo.z[0]))
     # and the samples are samples: seed 1 and seed 3 (different encoders, different keys) differ
     assert not np.allclose(np.asarray(pair.z[0]), np.asarray(pair.z[1]))
+    # one shared set (--primitives naming a saved set): the same D_hi for one seed as for two
+    prim[3].save(str(tmp_path / "shared"))
+    one, _, _ = offline.relabel_all([prim[3]], ds, cfg((3,), primitives=str(tmp_path / "shared")), key)
+    two, _, _ = offline.relabel_all([prim[3]], ds, cfg((1, 3), primitives=str(tmp_path / "shared")), key)
+    np.testing.assert_array_equal(np.asarray(one.z), np.asarray(two.z))
 
 
 def test_each_set_of_primitives_gets_its_own_z_bound(monkeypatch):
@@ -190,7 +196,6 @@ def test_each_set_of_primitives_gets_its_own_z_bound(monkeypatch):
 def test_cql_opal_seed_with_its_own_bound_in_a_vmap_equals_its_solo_run():
     """Two seeds with latent bounds 4 and 1 in one vmapped init + update: seed 1's state and its
     policy's actions equal seed 1 built alone with bound 1; each policy stays inside its own box."""
-
     import jax.numpy as jnp
 
     from opal_jax.data.relabel import Transitions
