@@ -44,7 +44,7 @@ from flax import struct
 from experiments.configs.offline import METHODS, preset
 from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs.plots import plot_visitation
-from opal_jax.errors import ConfigError
+from opal_jax.errors import ConfigError, OpalError
 from opal_jax.train.sharding import shard_batch
 
 
@@ -674,8 +674,8 @@ def main(argv: list[str] | None = None) -> int:
                 run(dataclasses.replace(cfg, method=m), argv, data=data)
         else:
             run(cfg, argv)
-    except ConfigError as e:
-        print(f"offline: {e}", file=sys.stderr)
+    except OpalError as e:  # also when run as `python -m experiments.offline`
+        print(f"offline: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
     return 0
 

@@ -13,6 +13,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from opal_jax.errors import OpalError
+
 COMMANDS: dict[str, tuple[str, str]] = {
     # command: (module, help)
     "data info": ("opal_jax.data.info", "summarise a dataset file (D4RL HDF5, Minari, OGBench/plain npz)"),
@@ -101,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
         name = " ".join(argv[:n_words])
         if name in COMMANDS:
             module = importlib.import_module(COMMANDS[name][0])
-            return int(module.main(argv[n_words:]) or 0)
+            try:
+                return int(module.main(argv[n_words:]) or 0)
+            except OpalError as e:  # bad input (data, config, checkpoint): one line, not a traceback
+                print(f"{name}: {type(e).__name__}: {e}", file=sys.stderr)
+                return 2
     print(f"unknown command: {' '.join(argv[:2])}\n\n{_usage()}", file=sys.stderr)
     return 2
 

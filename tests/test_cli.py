@@ -13,3 +13,17 @@ def test_every_flag_of_the_argparse_commands_has_a_docstring(config):
     module, name = config.split(":")
     cls = getattr(importlib.import_module(module), name)
     assert set(field_docs(cls)) == {f.name for f in dataclasses.fields(cls)}
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["pretrain", "--dataset", "{tmp}/nope.hdf5"], "pretrain: DatasetError: {tmp}/nope.hdf5: no such file"),
+    (["primitives", "check", "--primitives", "{tmp}", "--dataset", "{tmp}/nope.hdf5", "--env", "pointmaze-umaze"],
+     "primitives check: CheckpointError: {tmp} is not a saved Primitives directory"),
+])
+def test_bad_input_is_one_line_on_stderr_and_exit_code_2(tmp_path, capsys, argv, expected):
+    from opal_jax.cli import main
+
+    tmp = str(tmp_path)
+    assert main([a.format(tmp=tmp) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(expected.format(tmp=tmp)) and "Traceback" not in err
