@@ -163,10 +163,12 @@ def act(cfg: SACConfig, actor_params: Any, obs: jax.Array, key: jax.Array,
 
 
 def kl_to_prior(dist: PolicyDist, prior_mean: jax.Array, prior_log_std: jax.Array) -> jax.Array:
-    """Analytic KL(pi(.|s) || rho(.|s)) of two diagonal Gaussians (the latent actor is unsquashed)."""
-    if dist.squash or dist.scale != 1.0:
-        raise ConfigError("the KL penalty needs the Gaussian latent actor (SACConfig(squash=False), action_scale=1)")
-    return gaussian_kl(dist.mean, dist.log_std, prior_mean, prior_log_std)
+    """Analytic KL(pi(.|s) || rho(.|s)) of two diagonal Gaussians (the latent actor is unsquashed).
+    pi's action is scale * u with u ~ N(mean, std), i.e. N(scale * mean, scale * std); the scale
+    is a leaf and may be traced, so it enters the formula instead of being checked."""
+    if dist.squash:
+        raise ConfigError("the KL penalty needs the Gaussian latent actor (SACConfig(squash=False))")
+    return gaussian_kl(dist.scale * dist.mean, dist.log_std + jnp.log(dist.scale), prior_mean, prior_log_std)
 
 
 def penalised_reward(reward: jax.Array, dist: PolicyDist, prior_fn: PriorFn | None, obs: jax.Array,

@@ -36,6 +36,18 @@ def test_kl_penalty_equals_analytic_gaussian_kl():
     assert abs((logq - logp).mean() - expected[0]) < 0.05 * max(1.0, expected[0])
 
 
+def test_kl_penalty_of_a_scaled_actor_is_the_kl_of_its_actions_also_under_jit_and_vmap():
+    """a = scale * u, u ~ N(m, s): the KL is that of N(scale m, scale s); a traced scale is fine."""
+    m, ls = jnp.array([[0.3, -1.0]]), jnp.array([[-0.2, 0.4]])
+    pm, pls = jnp.array([[1.0, 0.5]]), jnp.array([[0.1, -0.3]])
+    scales = jnp.array([1.0, 2.5])
+    got = jax.jit(jax.vmap(lambda sc: sac.kl_to_prior(PolicyDist(m, ls, squash=False, scale=sc), pm, pls)))(scales)
+    for sc, kl in zip(np.asarray(scales), np.asarray(got), strict=True):
+        q = PolicyDist(sc * m, ls + np.log(sc), squash=False)  # the same actions, scale 1
+        np.testing.assert_allclose(kl, sac.kl_to_prior(q, pm, pls), rtol=1e-6)
+    assert float(got[1, 0]) != pytest.approx(float(got[0, 0]))  # and the scale matters
+
+
 def test_kl_penalty_needs_gaussian_actor():
     dist = PolicyDist(jnp.zeros((1, 2)), jnp.zeros((1, 2)), squash=True)
     with pytest.raises(ConfigError):
