@@ -7,7 +7,8 @@ PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 RUN   := $(PY) -m opal_jax
 
-# Overridable knobs (see README): ENV, METHOD, SEEDS, DATASET, N, SEED, OUT, ARGS
+# Overridable knobs (see README): ENV, METHOD, SEEDS, DATASET, N, SEED, ARGS, N_DEMOS, REWARD,
+# DEVICES (pretrain and offline only), TEST_WORKERS
 ENV     ?= pointmaze-umaze-diverse
 METHOD  ?= cql_opal
 SEEDS   ?= 0
@@ -29,8 +30,9 @@ help:
 	@echo "make test      the test suite (CPU)"
 	@echo "make data ENV=pointmaze-medium-diverse N=100000"
 	@echo "make pretrain DATASET=data/x.hdf5 ARGS='--num-updates 2000'"
-	@echo "make offline ENV=... METHOD=cql_opal|cql|iql|bc SEEDS=0,1,2,3"
+	@echo "make offline ENV=... METHOD=cql_opal|cql|iql|bc|cql_opal_c1 SEEDS=0,1,2,3"
 	@echo "make table | make imitation | make online | make expert | make bench | make lint"
+	@echo "make install (the .venv every target creates when missing) | make clean"
 
 $(STAMP): pyproject.toml
 	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (set PY312=/path/to/python3.12)"; exit 1; }
