@@ -44,7 +44,7 @@ from flax import struct
 from experiments.configs.offline import METHODS, preset
 from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs.plots import plot_visitation
-from opal_jax.errors import ConfigError, OpalError
+from opal_jax.errors import ConfigError
 from opal_jax.train.sharding import shard_batch
 
 
@@ -657,28 +657,28 @@ def _json_default(o):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`python -m opal_jax offline`; bad input raises an OpalError, which `opal_jax.cli.main`
+    turns into one line on stderr and exit code 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        cfg = parse_args(argv)
-        methods = [m for m in cfg.method.split(",") if m]
-        if len(methods) > 1:  # one dataset (generated once) for several methods, one after another
-            if cfg.tag:
-                raise ConfigError("--tag names one results file; drop it when --method lists several")
-            for m in methods:
-                resolve(dataclasses.replace(cfg, method=m))  # fail on a bad name before any work
-            first = resolve(dataclasses.replace(cfg, method=methods[0]))
-            t0 = time.time()
-            data = load_or_generate(first)
-            print(f"[offline] data ready in {time.time() - t0:.0f} s; methods: {', '.join(methods)}")
-            for m in methods:
-                run(dataclasses.replace(cfg, method=m), argv, data=data)
-        else:
-            run(cfg, argv)
-    except OpalError as e:  # also when run as `python -m experiments.offline`
-        print(f"offline: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
+    cfg = parse_args(argv)
+    methods = [m for m in cfg.method.split(",") if m]
+    if len(methods) > 1:  # one dataset (generated once) for several methods, one after another
+        if cfg.tag:
+            raise ConfigError("--tag names one results file; drop it when --method lists several")
+        for m in methods:
+            resolve(dataclasses.replace(cfg, method=m))  # fail on a bad name before any work
+        first = resolve(dataclasses.replace(cfg, method=methods[0]))
+        t0 = time.time()
+        data = load_or_generate(first)
+        print(f"[offline] data ready in {time.time() - t0:.0f} s; methods: {', '.join(methods)}")
+        for m in methods:
+            run(dataclasses.replace(cfg, method=m), argv, data=data)
+    else:
+        run(cfg, argv)
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the same error handling as `python -m opal_jax offline`
+    from opal_jax.cli import main as cli
+
+    sys.exit(cli(["offline", *sys.argv[1:]]))

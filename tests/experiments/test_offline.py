@@ -35,7 +35,9 @@ def test_bad_flags_raise_config_error(argv):
 
 
 def test_main_reports_bad_flags_with_exit_code_2(capsys):
-    assert offline.main(["--method", "nope"]) == 2
+    from opal_jax.cli import main as cli
+
+    assert cli(["offline", "--method", "nope"]) == 2
     assert "choose one of" in capsys.readouterr().err
 
 
