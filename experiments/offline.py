@@ -321,6 +321,12 @@ def relabel_all(prims: list, ds, cfg: OfflineConfig, key) -> tuple[StackedHighLe
     return hi, lo, z_scales
 
 
+def data_rows(n: int, S: int) -> jnp.ndarray:
+    """(n,) int32: the stacked-data row (set of primitives / relabelled D_hi) run i reads.
+    S == n: one set per seed; S == 1: every seed shares row 0."""
+    return jnp.arange(n, dtype=jnp.int32) % S
+
+
 def _stack(trees):
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
@@ -349,7 +355,7 @@ def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_
         return state.replace(learner=learner), metrics
 
     learners = jax.vmap(lambda d: bc.init_latent(d, cfg.primitive_lr))(decoders)
-    state = RunState(data_index=jnp.arange(n, dtype=jnp.int32) % S, learner=learners)
+    state = RunState(data_index=data_rows(n, S), learner=learners)
     tc = TrainConfig(num_steps=int(cfg.finetune_updates), log_every=min(cfg.log_every, cfg.finetune_updates),
                      checkpoint_every=0, progress=cfg.progress, desc="finetune primitives")
     res = train(None, step_fn, lo, tc, seeds, state=state, run_dir=os.path.join(run_dir, "finetune"),
@@ -552,7 +558,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         from opal_jax.envs.hierarchical import HierarchicalParams
 
         eval_params = lambda state: HierarchicalParams(task=actor_of(state.learner), primitive=decoders)
-        extra.update(z_scale=[z_scales[i % len(z_scales)] for i in range(n)], num_windows=int(hi.observations.shape[0]),
+        extra.update(z_scale=[z_scales[int(r)] for r in data_rows(n, len(z_scales))],
+                     num_windows=int(hi.observations.shape[0]),
                      high_level_discount=float(cfg.discount ** cfg.c),
                      primitives=cfg.primitives or os.path.join(run_dir, "pretrain"),
                      primitive_config=dataclasses.asdict(prims[0].config))
@@ -586,7 +593,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      time_limit_s=max(cfg.time_limit - (time.time() - t_start), 1.0) if cfg.time_limit else 0.0,
                      eval_reserve_s=float(cfg.eval_reserve))
     t0 = time.time()
-    res = train(init_fn, step_fn, data, tc, seeds, hparams=jnp.arange(n, dtype=jnp.int32) % S,
+    res = train(init_fn, step_fn, data, tc, seeds, hparams=data_rows(n, S),
                 run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn, mesh=_mesh(cfg, n))
     timings["offline_rl_s"] = time.time() - t0
     timings["eval_s_each"] = eval_seconds

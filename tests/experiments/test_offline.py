@@ -169,6 +169,12 @@ def test_relabel_all_samples_each_seeds_z_from_its_own_seed(tmp_path):
     np.testing.assert_array_equal(np.asarray(one.z), np.asarray(two.z))
 
 
+def test_data_rows_map_runs_to_their_own_or_the_shared_set_of_primitives():
+    assert offline.data_rows(4, 4).tolist() == [0, 1, 2, 3]  # one set per seed
+    assert offline.data_rows(4, 1).tolist() == [0, 0, 0, 0]  # one shared set
+    assert offline.data_rows(3, 1).dtype == np.int32
+
+
 def test_each_set_of_primitives_gets_its_own_z_bound(monkeypatch):
     """The default --z-scale is per set of primitives (the 99.9 % quantile of its own |z|, rounded
     up to 0.5), so a seed's bound does not depend on its companions; --z-scale sets every bound."""
