@@ -48,13 +48,25 @@ def load_results(results_dir: str) -> list[dict]:
     return rows
 
 
+def seed_success(r: dict, last: int = 1) -> list[float]:
+    """Each seed's success: the final evaluation (`last` = 1, the paper's protocol) or the mean of
+    its last `last` evaluations from the stored curves (steadier where single evaluations swing).
+    Falls back to the final value when the file has fewer evaluations or no curves."""
+    if last <= 1:
+        return list(r["final_success"])
+    curve = np.asarray((r.get("curves") or {}).get("success", []), float)
+    if curve.ndim != 2 or curve.shape[0] != len(r["final_success"]) or curve.shape[1] < last:
+        return list(r["final_success"])
+    return list(curve[:, -last:].mean(1))
+
+
 def cell(success: list[float]) -> str:
     s = 100 * np.asarray(success, float)
     txt = f"{s.mean():.1f} +- {s.std():.1f}"
     return txt if s.size == 4 else f"{txt} ({s.size})"
 
 
-def offline_table(rows: list[dict]) -> str:
+def offline_table(rows: list[dict], last: int = 1) -> str:
     by_env: dict[str, dict[str, dict]] = {}
     for r in rows:
         by_env.setdefault(r["env"], {})[r["tag"]] = r
@@ -66,7 +78,7 @@ def offline_table(rows: list[dict]) -> str:
     lines = ["| Environment | " + " | ".join(name for _, name in cols) + " |",
              "|---|" + "---|" * len(cols)]
     for e in envs:
-        lines.append(f"| {e} | " + " | ".join(cell(by_env[e][k]["final_success"]) if k in by_env[e] else "-"
+        lines.append(f"| {e} | " + " | ".join(cell(seed_success(by_env[e][k], last)) if k in by_env[e] else "-"
                                            for k, _ in cols) + " |")
     paper_envs = [e for e in envs if e in PAPER]
     if paper_envs:
@@ -74,7 +86,8 @@ def offline_table(rows: list[dict]) -> str:
             lines.append(f"| {e} (paper) | " + " | ".join(
                 f"{PAPER[e][k]:.1f}" if k in PAPER[e] else "-" for k, _ in cols) + " |")
     lines.append("")
-    lines.append("Success rate (%), mean +- std over seeds (number of seeds in brackets when not 4), "
+    which = "final evaluation" if last <= 1 else f"mean of each seed's last {last} evaluations"
+    lines.append(f"Success rate (%, {which}), mean +- std over seeds (number of seeds in brackets when not 4), "
                  f"{_episodes(rows)} evaluation episodes per seed.")
     return "\n".join(lines)
 
@@ -84,7 +97,7 @@ def _episodes(rows) -> str:
     return "/".join(str(e) for e in eps) if eps else "?"
 
 
-def other_table(rows: list[dict]) -> str:
+def other_table(rows: list[dict], last: int = 1) -> str:
     known = {k for k, _ in OFFLINE_COLUMNS}
     other = [r for r in rows if r["tag"] not in known]
     if not other:
@@ -92,10 +105,8 @@ def other_table(rows: list[dict]) -> str:
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
     for r in sorted(other, key=lambda r: (r["env"], r["tag"])):
         wall = r.get("wall_clock_s_total", r.get("wall_clock_s"))
-        lines.append(f"| {r['env']} | {r['tag']} | {cell(r['final_success'])} | {len(r['final_success'])} | "
-                     f"{r.get('device', '?')} | {wall:.0f} |" if wall is not None else
-                     f"| {r['env']} | {r['tag']} | {cell(r['final_success'])} | {len(r['final_success'])} | "
-                     f"{r.get('device', '?')} | - |")
+        lines.append(f"| {r['env']} | {r['tag']} | {cell(seed_success(r, last))} | {len(r['final_success'])} | "
+                     f"{r.get('device', '?')} | {'-' if wall is None else f'{wall:.0f}'} |")
     return "\n".join(lines)
 
 
@@ -112,15 +123,15 @@ def details(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def render(results_dir: str = "results", with_details: bool = True) -> str:
+def render(results_dir: str = "results", with_details: bool = True, last: int = 1) -> str:
     rows = load_results(results_dir)
     if not rows:
         return f"(no results under {results_dir}/<env>/<method>.json yet)"
     parts = []
-    off = offline_table(rows)
+    off = offline_table(rows, last)
     if off:
         parts += ["### Offline RL (paper Table 1 layout)", "", off]
-    oth = other_table(rows)
+    oth = other_table(rows, last)
     if oth:
         parts += ["", "### Other experiments", "", oth]
     if with_details:
@@ -133,8 +144,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results-dir", default="results")
     p.add_argument("--out", default=None, help="also write the markdown here")
     p.add_argument("--no-details", action="store_true", help="omit the per-run device/command table")
+    p.add_argument("--last", type=int, default=1, metavar="K",
+                   help="each seed's mean over its last K evaluations instead of the final one (default 1)")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
-    text = render(args.results_dir, with_details=not args.no_details)
+    if args.last < 1:
+        p.error(f"--last must be >= 1, got {args.last}")
+    text = render(args.results_dir, with_details=not args.no_details, last=args.last)
     print(text)
     if args.out:
         write_text(args.out, text + "\n")

@@ -115,6 +115,22 @@ def test_success_curves_merge_earlier_calls_from_the_eval_csv(tmp_path):
     assert success_curves(str(tmp_path / "missing.csv"), this_call, 2)["step"] == [20, 30]
 
 
+def test_table_last_k_averages_each_seeds_last_evaluations(tmp_path, capsys):
+    d = tmp_path / "res" / "pointmaze-umaze-diverse"
+    d.mkdir(parents=True)
+    r = {"final_success": [0.2, 0.6], "curves": {"step": [1, 2, 3], "success": [[1.0, 0.0, 0.2], [0.0, 1.0, 0.6]]}}
+    (d / "cql_opal.json").write_text(json.dumps(r))
+    (d / "bc.json").write_text(json.dumps({"final_success": [0.5, 0.5]}))  # no curves: the final value
+    assert table.seed_success(r) == [0.2, 0.6]
+    assert table.seed_success(r, 2) == pytest.approx([0.1, 0.8])
+    assert table.seed_success(r, 4) == [0.2, 0.6]  # fewer evaluations than asked: the final value
+    md = table.render(str(tmp_path / "res"), with_details=False, last=2)
+    assert "| 45.0 +- 35.0 (2) |" in md and "| 50.0 +- 0.0 (2) |" in md and "last 2 evaluations" in md
+    assert "| 40.0 +- 20.0 (2) |" in table.render(str(tmp_path / "res"), with_details=False)
+    with pytest.raises(SystemExit):
+        table.main(["--results-dir", str(tmp_path / "res"), "--last", "0"])
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
