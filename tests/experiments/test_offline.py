@@ -115,7 +115,7 @@ def test_success_curves_merge_earlier_calls_from_the_eval_csv(tmp_path):
     assert success_curves(str(tmp_path / "missing.csv"), this_call, 2)["step"] == [20, 30]
 
 
-def test_table_last_k_averages_each_seeds_last_evaluations(tmp_path, capsys):
+def test_table_last_k_averages_each_seeds_last_evaluations(tmp_path):
     d = tmp_path / "res" / "pointmaze-umaze-diverse"
     d.mkdir(parents=True)
     r = {"final_success": [0.2, 0.6], "curves": {"step": [1, 2, 3], "success": [[1.0, 0.0, 0.2], [0.0, 1.0, 0.6]]}}
