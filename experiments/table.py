@@ -86,7 +86,8 @@ def offline_table(rows: list[dict], last: int = 1) -> str:
             lines.append(f"| {e} (paper) | " + " | ".join(
                 f"{PAPER[e][k]:.1f}" if k in PAPER[e] else "-" for k, _ in cols) + " |")
     lines.append("")
-    which = "final evaluation" if last <= 1 else f"mean of each seed's last {last} evaluations"
+    which = ("final evaluation" if last <= 1 else
+             f"mean of each seed's last {last} evaluations; the final one where a file has fewer")
     lines.append(f"Success rate (%, {which}), mean +- std over seeds (number of seeds in brackets when not 4), "
                  f"{_episodes(rows)} evaluation episodes per seed.")
     return "\n".join(lines)
@@ -145,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="also write the markdown here")
     p.add_argument("--no-details", action="store_true", help="omit the per-run device/command table")
     p.add_argument("--last", type=int, default=1, metavar="K",
-                   help="each seed's mean over its last K evaluations instead of the final one (default 1)")
+                   help="each seed's mean over its last K evaluations instead of the final one (default 1); "
+                        "a file with fewer than K evaluations keeps its final one")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.last < 1:
         p.error(f"--last must be >= 1, got {args.last}")
