@@ -23,7 +23,7 @@ DEVICES ?= 1
 # workers on CI's 2 cores take ~0.7x the wall-clock of one (614 s against 888 s, 2026-12-16)
 TEST_WORKERS ?= 2
 
-.PHONY: help install demo test lint data expert pretrain offline table imitation online bench clean
+.PHONY: help install demo test lint data expert pretrain offline table imitation online bench clean clean-runs
 
 help:
 	@echo "make demo      full CPU pipeline on the built-in default (pointmaze umaze)"
@@ -32,7 +32,8 @@ help:
 	@echo "make pretrain DATASET=data/x.hdf5 ARGS='--num-updates 2000'"
 	@echo "make offline ENV=... METHOD=cql_opal|cql|iql|bc|cql_opal_c1 SEEDS=0,1,2,3"
 	@echo "make table | make imitation | make online | make expert | make bench | make lint"
-	@echo "make install (the .venv every target creates when missing) | make clean"
+	@echo "make install (the .venv every target creates when missing)"
+	@echo "make clean     .venv and caches (keeps runs/: checkpoints, logs) | make clean-runs  deletes runs/"
 
 $(STAMP): pyproject.toml
 	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (set PY312=/path/to/python3.12)"; exit 1; }
@@ -76,5 +77,9 @@ online: $(STAMP)
 bench: $(STAMP)
 	$(RUN) bench $(ARGS)
 
+# clean keeps runs/ (training checkpoints and logs, hours of work); clean-runs deletes it
 clean:
-	rm -rf $(VENV) .pytest_cache runs
+	rm -rf $(VENV) .pytest_cache
+
+clean-runs:
+	rm -rf runs
