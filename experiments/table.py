@@ -42,7 +42,10 @@ def load_results(results_dir: str) -> list[dict]:
         if "final_success" not in r:
             continue
         r.setdefault("env", os.path.basename(os.path.dirname(path)))
-        r["tag"] = r.get("tag") or os.path.splitext(os.path.basename(path))[0]
+        # the row is named by the file (results/<env>/<tag>.json), not by the tag stored inside:
+        # a copy kept under another name (e.g. more seeds of the same method) is its own row and
+        # does not silently replace the file it was copied from
+        r["tag"] = os.path.splitext(os.path.basename(path))[0]
         r["_path"] = path
         rows.append(r)
     return rows

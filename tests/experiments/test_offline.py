@@ -131,6 +131,18 @@ def test_table_last_k_averages_each_seeds_last_evaluations(tmp_path):
         table.main(["--results-dir", str(tmp_path / "res"), "--last", "0"])
 
 
+def test_table_names_rows_by_file_so_a_renamed_copy_does_not_replace_the_original(tmp_path):
+    d = tmp_path / "res" / "pointmaze-umaze-diverse"
+    d.mkdir(parents=True)
+    (d / "cql_opal.json").write_text(json.dumps({"tag": "cql_opal", "final_success": [0.2, 0.6]}))
+    # more seeds of the same method, copied under another name: the tag inside is still cql_opal
+    (d / "cql_opal_s4to7.json").write_text(json.dumps({"tag": "cql_opal", "final_success": [1.0, 0.0]}))
+    md = table.render(str(tmp_path / "res"), with_details=False)
+    offline_part, other_part = md.split("### Other experiments")
+    assert "| pointmaze-umaze-diverse | 40.0 +- 20.0 (2) |" in offline_part
+    assert "| pointmaze-umaze-diverse | cql_opal_s4to7 | 50.0 +- 50.0 (2) | 2 |" in other_part
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
