@@ -5,6 +5,10 @@ per method, success rate in % as mean +- std over seeds, seed count in brackets 
 4), followed by the paper's own numbers for reference. Results of other experiments (few-shot
 imitation, online RL, ablations with their own tags) go into a second table, one row per
 (environment, method).
+
+More seeds of a method run later go into their own file, `<tag>_s<first>to<last>.json` (or
+`<tag>_s<seed>.json`), which is its own row; `--pool` merges such files into the `<tag>` row of
+their environment (e.g. `cql_opal.json` seeds 0-3 + `cql_opal_s4to7.json` seeds 4-7 = 8 seeds).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import argparse
 import glob
 import json
 import os
+import re
 import sys
 
 import numpy as np
@@ -51,10 +56,49 @@ def load_results(results_dir: str) -> list[dict]:
     return rows
 
 
+SEED_SUFFIX = re.compile(r"^(?P<base>.+)_s\d+(?:to\d+)?$")  # cql_opal_s4to7 -> cql_opal
+
+
+def pool_rows(rows: list[dict]) -> list[dict]:
+    """Merge every `<tag>_s<seeds>` file into the `<tag>` row of the same environment (seeds
+    concatenated, in file-name order after `<tag>.json` itself). A suffixed file with no `<tag>`
+    file keeps its own name. Raises ValueError when two files of one row share a seed or were
+    evaluated with different episode counts: their seeds could not be pooled as one sample."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        m = SEED_SUFFIX.match(r["tag"])
+        base = m["base"] if m and any(o["env"] == r["env"] and o["tag"] == m["base"] for o in rows) else r["tag"]
+        groups.setdefault((r["env"], base), []).append(r)
+    out = []
+    for (env, base), parts in groups.items():
+        if len(parts) == 1:
+            out.append(parts[0])
+            continue
+        parts = sorted(parts, key=lambda p: (p["tag"] != base, p["tag"]))
+        names = [os.path.basename(p["_path"]) for p in parts]
+        seeds = [s for p in parts for s in p.get("seeds", [])]
+        if len(set(seeds)) < len(seeds):
+            raise ValueError(f"table --pool: {env}: {' + '.join(names)} share seeds {sorted(seeds)}; "
+                             "pool only files with different seeds")
+        episodes = {int(p.get("eval_episodes", p.get("num_episodes", 0)) or 0) for p in parts} - {0}
+        if len(episodes) > 1:
+            raise ValueError(f"table --pool: {env}: {' + '.join(names)} were evaluated with "
+                             f"{sorted(episodes)} episodes per seed; pool only like with like")
+        walls = [p.get("wall_clock_s_total", p.get("wall_clock_s")) for p in parts]
+        out.append({**parts[0], "tag": base, "_parts": parts, "_pooled_from": names,
+                    "seeds": seeds, "final_success": [x for p in parts for x in p["final_success"]],
+                    "device": "/".join(dict.fromkeys(str(p.get("device", "?")) for p in parts)),
+                    "wall_clock_s_total": None if None in walls else float(sum(walls))})
+    return out
+
+
 def seed_success(r: dict, last: int = 1) -> list[float]:
     """Each seed's success: the final evaluation (`last` = 1, the paper's protocol) or the mean of
     its last `last` evaluations from the stored curves (steadier where single evaluations swing).
-    Falls back to the final value when the file has fewer evaluations or no curves."""
+    Falls back to the final value when the file has fewer evaluations or no curves. A pooled row
+    (`pool_rows`) takes each file's seeds from that file's own curves."""
+    if "_parts" in r:
+        return [x for p in r["_parts"] for x in seed_success(p, last)]
     if last <= 1:
         return list(r["final_success"])
     curve = np.asarray((r.get("curves") or {}).get("success", []), float)
@@ -127,10 +171,11 @@ def details(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def render(results_dir: str = "results", with_details: bool = True, last: int = 1) -> str:
-    rows = load_results(results_dir)
-    if not rows:
+def render(results_dir: str = "results", with_details: bool = True, last: int = 1, pool: bool = False) -> str:
+    files = load_results(results_dir)
+    if not files:
         return f"(no results under {results_dir}/<env>/<method>.json yet)"
+    rows = pool_rows(files) if pool else files
     parts = []
     off = offline_table(rows, last)
     if off:
@@ -138,8 +183,13 @@ def render(results_dir: str = "results", with_details: bool = True, last: int = 
     oth = other_table(rows, last)
     if oth:
         parts += ["", "### Other experiments", "", oth]
+    pooled = [r for r in rows if "_parts" in r]
+    if pooled:
+        parts += ["", "Pooled rows (`--pool`): " + "; ".join(
+            f"{r['env']} {r['tag']} = {' + '.join(r['_pooled_from'])} ({len(r['final_success'])} seeds)"
+            for r in sorted(pooled, key=lambda r: (r["env"], r["tag"])))]
     if with_details:
-        parts += ["", "### Runs", "", details(rows)]
+        parts += ["", "### Runs", "", details(files)]
     return "\n".join(parts)
 
 
@@ -151,10 +201,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--last", type=int, default=1, metavar="K",
                    help="each seed's mean over its last K evaluations instead of the final one (default 1); "
                         "a file with fewer than K evaluations keeps its final one")
+    p.add_argument("--pool", action="store_true",
+                   help="merge each <tag>_s<seeds>.json (more seeds run later, e.g. cql_opal_s4to7) into the "
+                        "<tag> row of its environment")
     args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.last < 1:
         p.error(f"--last must be >= 1, got {args.last}")
-    text = render(args.results_dir, with_details=not args.no_details, last=args.last)
+    try:
+        text = render(args.results_dir, with_details=not args.no_details, last=args.last, pool=args.pool)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
     print(text)
     if args.out:
         write_text(args.out, text + "\n")

@@ -143,6 +143,39 @@ def test_table_names_rows_by_file_so_a_renamed_copy_does_not_replace_the_origina
     assert "| pointmaze-umaze-diverse | cql_opal_s4to7 | 50.0 +- 50.0 (2) | 2 |" in other_part
 
 
+def test_table_pool_merges_later_seed_files_into_their_method_row(tmp_path, capsys):
+    d = tmp_path / "res" / "pointmaze-umaze-diverse"
+    d.mkdir(parents=True)
+
+    def write(name, seeds, final, curve, episodes=100):
+        (d / name).write_text(json.dumps({"tag": "cql_opal", "seeds": seeds, "final_success": final,
+                                          "eval_episodes": episodes, "wall_clock_s": 10.0,
+                                          "curves": {"step": [1, 2], "success": curve}}))
+
+    write("cql_opal.json", [0, 1], [0.2, 0.6], [[0.0, 0.2], [0.2, 0.6]])
+    write("cql_opal_s2to3.json", [2, 3], [1.0, 0.0], [[0.6, 1.0], [1.0, 0.0]])
+    write("iql_s5.json", [5], [0.5], [[0.5, 0.5]])  # no iql.json to pool into: its own row
+    res = str(tmp_path / "res")
+    unpooled = table.render(res, with_details=False)
+    assert "| 40.0 +- 20.0 (2) |" in unpooled and "| cql_opal_s2to3 | 50.0 +- 50.0 (2) |" in unpooled
+    md = table.render(res, with_details=False, pool=True)
+    # 4 seeds: 0.2, 0.6, 1.0, 0.0 -> mean 45, population std sqrt(0.1475) = 38.4
+    assert "| pointmaze-umaze-diverse | 45.0 +- 38.4 |" in md and "cql_opal_s2to3 |" not in md.split("Pooled")[0]
+    assert "| iql_s5 | 50.0 +- 0.0 (1) |" in md
+    assert "cql_opal = cql_opal.json + cql_opal_s2to3.json (4 seeds)" in md
+    # last 2 evaluations from each file's own curves: 0.1, 0.4, 0.8, 0.5
+    assert "| pointmaze-umaze-diverse | 45.0 +- 25.0 |" in table.render(res, with_details=False, last=2, pool=True)
+    # the per-run table still lists every file
+    assert table.render(res, pool=True).count("| cql_opal") == 2
+    write("cql_opal_s1to2.json", [1, 2], [0.0, 0.0], [[0.0, 0.0], [0.0, 0.0]])  # seed 1 twice
+    assert table.main(["--results-dir", res, "--pool"]) == 2
+    assert "share seeds" in capsys.readouterr().err
+    (d / "cql_opal_s1to2.json").unlink()
+    write("cql_opal_s8.json", [8], [0.0], [[0.0, 0.0]], episodes=20)
+    with pytest.raises(ValueError, match="episodes"):
+        table.render(res, pool=True)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
