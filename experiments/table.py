@@ -46,10 +46,13 @@ def load_results(results_dir: str) -> list[dict]:
             continue
         if "final_success" not in r:
             continue
-        r.setdefault("env", os.path.basename(os.path.dirname(path)))
-        # the row is named by the file (results/<env>/<tag>.json), not by the tag stored inside:
-        # a copy kept under another name (e.g. more seeds of the same method) is its own row and
-        # does not silently replace the file it was copied from
+        # the row is named by the file (results/<env>/<tag>.json), not by the env and tag stored
+        # inside: a copy kept under another name (e.g. more seeds of the same method) is its own
+        # row and does not silently replace the file it was copied from
+        env = os.path.basename(os.path.dirname(path))
+        if r.get("env", env) != env:
+            print(f"table: {path} says env {r['env']!r}; listed under its directory, {env!r}", file=sys.stderr)
+        r["env"] = env
         r["tag"] = os.path.splitext(os.path.basename(path))[0]
         r["_path"] = path
         rows.append(r)

@@ -131,7 +131,7 @@ def test_table_last_k_averages_each_seeds_last_evaluations(tmp_path):
         table.main(["--results-dir", str(tmp_path / "res"), "--last", "0"])
 
 
-def test_table_names_rows_by_file_so_a_renamed_copy_does_not_replace_the_original(tmp_path):
+def test_table_names_rows_by_file_so_a_renamed_copy_does_not_replace_the_original(tmp_path, capsys):
     d = tmp_path / "res" / "pointmaze-umaze-diverse"
     d.mkdir(parents=True)
     (d / "cql_opal.json").write_text(json.dumps({"tag": "cql_opal", "final_success": [0.2, 0.6]}))
@@ -141,6 +141,13 @@ def test_table_names_rows_by_file_so_a_renamed_copy_does_not_replace_the_origina
     offline_part, other_part = md.split("### Other experiments")
     assert "| pointmaze-umaze-diverse | 40.0 +- 20.0 (2) |" in offline_part
     assert "| pointmaze-umaze-diverse | cql_opal_s4to7 | 50.0 +- 50.0 (2) | 2 |" in other_part
+    # a file copied into another env's directory is listed under that directory, with a warning
+    d2 = tmp_path / "res" / "pointmaze-large-diverse"
+    d2.mkdir()
+    (d2 / "bc.json").write_text(json.dumps({"env": "pointmaze-umaze-diverse", "final_success": [0.5]}))
+    md = table.render(str(tmp_path / "res"), with_details=False)
+    assert "| pointmaze-large-diverse | 50.0 +- 0.0 (1) |" in md
+    assert "says env 'pointmaze-umaze-diverse'" in capsys.readouterr().err
 
 
 def test_table_pool_merges_later_seed_files_into_their_method_row(tmp_path, capsys):
