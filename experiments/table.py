@@ -62,15 +62,26 @@ def load_results(results_dir: str) -> list[dict]:
 SEED_SUFFIX = re.compile(r"^(?P<base>.+)_s\d+(?:to\d+)?$")  # cql_opal_s4to7 -> cql_opal
 
 
+def eval_episodes(r: dict) -> int:
+    """Evaluation episodes per seed of a results file (0 when it does not say)."""
+    return int(r.get("eval_episodes", r.get("num_episodes", 0)) or 0)
+
+
+def wall_clock(r: dict) -> float | None:
+    """A results file's wall-clock, summed over every call of a resumed run where it has that."""
+    return r.get("wall_clock_s_total", r.get("wall_clock_s"))
+
+
 def pool_rows(rows: list[dict]) -> list[dict]:
     """Merge every `<tag>_s<seeds>` file into the `<tag>` row of the same environment (seeds
     concatenated, in file-name order after `<tag>.json` itself). A suffixed file with no `<tag>`
     file keeps its own name. Raises ValueError when two files of one row share a seed or were
     evaluated with different episode counts: their seeds could not be pooled as one sample."""
+    files = {(r["env"], r["tag"]) for r in rows}
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
         m = SEED_SUFFIX.match(r["tag"])
-        base = m["base"] if m and any(o["env"] == r["env"] and o["tag"] == m["base"] for o in rows) else r["tag"]
+        base = m["base"] if m and (r["env"], m["base"]) in files else r["tag"]
         groups.setdefault((r["env"], base), []).append(r)
     out = []
     for (env, base), parts in groups.items():
@@ -83,11 +94,11 @@ def pool_rows(rows: list[dict]) -> list[dict]:
         if len(set(seeds)) < len(seeds):
             raise ValueError(f"table --pool: {env}: {' + '.join(names)} share seeds {sorted(seeds)}; "
                              "pool only files with different seeds")
-        episodes = {int(p.get("eval_episodes", p.get("num_episodes", 0)) or 0) for p in parts} - {0}
+        episodes = {eval_episodes(p) for p in parts} - {0}
         if len(episodes) > 1:
             raise ValueError(f"table --pool: {env}: {' + '.join(names)} were evaluated with "
                              f"{sorted(episodes)} episodes per seed; pool only like with like")
-        walls = [p.get("wall_clock_s_total", p.get("wall_clock_s")) for p in parts]
+        walls = [wall_clock(p) for p in parts]
         out.append({**parts[0], "tag": base, "_parts": parts, "_pooled_from": names,
                     "seeds": seeds, "final_success": [x for p in parts for x in p["final_success"]],
                     "device": "/".join(dict.fromkeys(str(p.get("device", "?")) for p in parts)),
@@ -144,7 +155,7 @@ def offline_table(rows: list[dict], last: int = 1) -> str:
 
 
 def _episodes(rows) -> str:
-    eps = sorted({int(r.get("eval_episodes", r.get("num_episodes", 0)) or 0) for r in rows} - {0})
+    eps = sorted({eval_episodes(r) for r in rows} - {0})
     return "/".join(str(e) for e in eps) if eps else "?"
 
 
@@ -155,7 +166,7 @@ def other_table(rows: list[dict], last: int = 1) -> str:
         return ""
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
     for r in sorted(other, key=lambda r: (r["env"], r["tag"])):
-        wall = r.get("wall_clock_s_total", r.get("wall_clock_s"))
+        wall = wall_clock(r)
         lines.append(f"| {r['env']} | {r['tag']} | {cell(seed_success(r, last))} | {len(r['final_success'])} | "
                      f"{r.get('device', '?')} | {'-' if wall is None else f'{wall:.0f}'} |")
     return "\n".join(lines)
@@ -166,7 +177,7 @@ def details(rows: list[dict]) -> str:
     lines = ["| Environment | Method | Device | Updates | Calls | Wall-clock (s) | Command (last call) |",
              "|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["env"], r["tag"])):
-        wall = r.get("wall_clock_s_total", r.get("wall_clock_s"))
+        wall = wall_clock(r)
         upd = r.get("updates_done")
         lines.append(f"| {r['env']} | {r['tag']} | {r.get('device', '?')} | {'-' if upd is None else upd} | "
                      f"{len(r.get('calls', [])) or 1} | {'-' if wall is None else f'{wall:.0f}'} | "
