@@ -297,18 +297,16 @@ def _demo_rollout(env, controller, planner, action_noise: float, horizon: int):
         k_reset, k_run = jax.random.split(key)
         s0 = env.reset(k_reset)
 
-        def step(c, k):
-            s, done = c
+        def step(s, k):
+            # the raw env does not stop at `done` (done = success now): the episode runs on to the
+            # horizon, so a demo may be kept for a few steps past its success (collect_demos' extend)
             k_pol, k_noise = jax.random.split(k)
             a, _ = policy(controller_params, s.obs, s.info["goal"], k_pol)
             a = jnp.clip(a + action_noise * jax.random.normal(k_noise, a.shape), -1.0, 1.0)
             nxt = env.step(s, a)
-            alive = done <= 0
-            s_new = jax.tree.map(lambda x, y: jnp.where(alive, x, y), nxt, s)
-            return (s_new, jnp.where(alive, nxt.done, done)), (s.obs, a, nxt.reward, nxt.done, alive,
-                                                                nxt.metrics["success"])
+            return nxt, (s.obs, a, nxt.reward, nxt.done, nxt.metrics["success"])
 
-        _, traj = jax.lax.scan(step, (s0, s0.done), jax.random.split(k_run, horizon))
+        _, traj = jax.lax.scan(step, s0, jax.random.split(k_run, horizon))
         return traj
 
     return jax.jit(jax.vmap(episode, in_axes=(None, 0)))
@@ -316,23 +314,27 @@ def _demo_rollout(env, controller, planner, action_noise: float, horizon: int):
 
 def collect_demos(env, controller, controller_params, planner, num_demos: int, key: jax.Array, *,
                   action_noise: float = 0.0, batch: int | None = None, max_rounds: int = 20,
-                  horizon: int | None = None) -> tuple[list[dict], float]:
+                  horizon: int | None = None, extend: int = 0) -> tuple[list[dict], float]:
     """`num_demos` successful episodes of planner + controller on `env` (its evaluation task:
     start at the reset cell, goal near the evaluation cell, done on success), each cut at its
-    success step (a terminal). Returns (episodes, success rate of all episodes tried)."""
+    first success step, or with `extend` > 0 that many steps later (the expert keeps driving to
+    the goal; never past the horizon). The last kept step is the episode's one terminal.
+    Returns (episodes, success rate of all episodes tried)."""
+    if extend < 0:
+        raise ConfigError(f"extend must be >= 0, got {extend}")
     horizon = int(horizon or env.horizon)
     batch = int(batch or max(2 * num_demos, 4))
     run = _demo_rollout(env, controller, planner, float(action_noise), horizon)
     demos, tried, succeeded = [], 0, 0
     for r in range(max_rounds):
-        obs, act, rew, done, alive, success = jax.device_get(run(controller_params, jax.random.split(jax.random.fold_in(key, r), batch)))
+        obs, act, rew, done, success = jax.device_get(run(controller_params, jax.random.split(jax.random.fold_in(key, r), batch)))
         for i in range(batch):
             tried += 1
             ended = np.flatnonzero(np.asarray(done[i]) > 0)
             if ended.size == 0 or not success[i, ended[0]] > 0:
                 continue
             succeeded += 1
-            t = int(ended[0]) + 1
+            t = min(int(ended[0]) + 1 + extend, horizon)
             if len(demos) < num_demos:
                 term = np.zeros(t, bool)
                 term[-1] = True
@@ -429,6 +431,11 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """How many of the dataset's windows (a fixed random subset) are labelled for that (0 = all)."""
     demo_noise: float = 0.1
     """Gaussian action noise of the expert (its demos are stochastic, as the paper's)."""
+    demo_extend: int = 0
+    """Keep each demo this many steps past its success (the expert goes on driving to the goal;
+    0 = cut at success). With a cut at success no window of c steps starts in the last c - 1
+    states before the goal, so pi_psi(z|s) never sees them; `--demo-extend c` covers them.
+    The same demos go to every method."""
     demo_seed: int = 10_000
     """Seed of the demo collection (the same demos for every method and seed)."""
     eval_episodes: int = 100
@@ -464,7 +471,7 @@ class ImitationConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
-        for name in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius"):
+        for name in ("obs_noise", "demo_extend", "task_pretrain_steps", "task_pretrain_windows", "prior_radius"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
@@ -526,7 +533,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
 
     controller, cparams = make_controller(spec.env_name)
     demos, expert_rate = collect_demos(env, controller, cparams, get_planner(spec.maze), cfg.num_demos,
-                                       jax.random.PRNGKey(cfg.demo_seed), action_noise=cfg.demo_noise)
+                                       jax.random.PRNGKey(cfg.demo_seed), action_noise=cfg.demo_noise,
+                                       extend=cfg.demo_extend)
     demo_ds = Dataset.from_episodes(demos, source=f"<{cfg.num_demos} expert demos>")
     lengths = [len(d["observations"]) for d in demos]
     print(f"[imitation] {len(demos)} demos, lengths {lengths}, expert success {expert_rate:.2f}")

@@ -132,6 +132,19 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
         assert len(d["observations"]) < env.horizon
         assert np.linalg.norm(d["observations"][0, :2] - np.asarray(env.maze.reset_xy)) < 0.2
         assert np.linalg.norm(d["observations"][-1, :2] - goal) < 3.0  # one step before success
+    # the same episodes kept 5 steps past success: the cut demos are their prefixes
+    longer, rate_l = imitation.collect_demos(env, PointPD(), None, get_planner("umaze"), 6, jax.random.PRNGKey(0),
+                                             action_noise=0.1, batch=4, extend=5)
+    assert rate_l == rate
+    for d, e in zip(demos, longer, strict=True):
+        t = len(d["observations"])
+        assert len(e["observations"]) == t + 5 and e["terminals"][-1] and not e["terminals"][:-1].any()
+        for k in ("observations", "actions", "rewards"):
+            np.testing.assert_array_equal(e[k][:t], d[k])
+        # the expert stays by the goal: the extra states are near the one before success
+        assert np.linalg.norm(e["observations"][t:, :2] - d["observations"][-1, :2], axis=1).max() < 0.6
+    with pytest.raises(ConfigError):
+        imitation.collect_demos(env, PointPD(), None, get_planner("umaze"), 1, jax.random.PRNGKey(0), extend=-1)
     # stands in for the undirected dataset: enough for a tiny OPAL and the BC pre-training
     path = str(tmp_path / "umaze.hdf5")
     write_d4rl(Dataset.from_episodes(demos), path)
@@ -142,7 +155,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32",
-            "--obs-noise", "0.1", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--obs-noise", "0.1", "--demo-extend", "3", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress"]
     assert imitation.main(argv) == 0
     files = {m: out / "pointmaze-umaze-diverse" / f"il_{m}_tiny.json" for m in ("bc_opal", "bc_pretrained")}
