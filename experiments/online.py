@@ -15,7 +15,10 @@ All seeds of a method train in one vmapped jit (`train/loop.py`); every env step
 transition counts its k <= c steps), so methods compare at equal interaction. Evaluation: the
 D4RL protocol (`envs/eval.py`, 100 episodes, deterministic policies; the hierarchical policy
 picks z every c steps). Writes `results/<env>-diverse/<method>_<reward>.json` and a plot
-`results/<env>-diverse/online_<reward>.png` (mean and min/max over seeds).
+`results/<env>-diverse/online_<reward>.png` (mean and min/max over seeds). Each method trains
+in `runs/online/<env>-diverse/<method>_<reward>` (`--run-dir`): checkpoints (the replay buffer
+included) and CSV logs; the same command again resumes there, so a run cut by `--time-limit`
+goes on to `--env-steps` over several calls, its curves and `calls` record joined.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import json
 import math
 import os
 import shlex
+import shutil
 import time
 
 import jax
@@ -107,6 +111,15 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     """Results root."""
     tag: str = ""
     """Suffix of the results name (`<method>_<reward>_<tag>.json`), for runs with other settings."""
+    run_dir: str | None = None
+    """Root of checkpoints and logs: each method trains in <run_dir>/<method>_<reward>[_<tag>]
+    (default runs/online/<env>). The same command again resumes there from the last checkpoint
+    (a call stopped by --time-limit saves one); a finished run is only evaluated again."""
+    checkpoint_every: int = 0
+    """Also checkpoint every this many loop steps (0: only when a call ends). A checkpoint holds
+    the replay buffer: 4 seeds of the default 1e6 transitions are ~1 GB on antmaze."""
+    resume: bool = True
+    """`--no-resume` deletes a method's run dir and trains it from scratch."""
     progress: bool = True
     """Progress bars."""
 
@@ -116,6 +129,8 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"unknown methods {sorted(bad)}; choose from {', '.join(METHODS)}")
         if self.reward not in ("sparse", "dense"):
             raise ConfigError(f"--reward must be 'sparse' or 'dense', got {self.reward!r}")
+        if self.checkpoint_every < 0:
+            raise ConfigError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
         for name in ("env_steps", "num_envs", "updates_per_step", "evals", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
@@ -208,6 +223,57 @@ def _latent_policy(sac_cfg, c, deterministic=True):
     return hierarchical_policy(task, P.decode_mode, c)  # the mode: exploration comes from pi_psi
 
 
+# settings that do not enter the training state: a run dir resumes under any of them
+_NOT_TRAINING = ("methods", "evals", "eval_episodes", "eval_horizon", "eval_sampled", "time_limit", "out",
+                 "run_dir", "checkpoint_every", "resume", "progress")
+
+
+def method_run_dir(cfg: OnlineExpConfig, method: str) -> str:
+    from opal_jax.envs.registry import parse_name
+
+    root = cfg.run_dir or os.path.join("runs", "online", parse_name(cfg.env).dataset_name)
+    return os.path.join(root, cfg.result_name(method))
+
+
+def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tuple[str, bool]:
+    """(the method's run dir, whether it holds a checkpoint to resume from). The dir records the
+    training settings it was started with (`online_settings.json`); another command under the
+    same name is refused rather than resumed (`--no-resume` deletes the dir first)."""
+    run_dir = method_run_dir(cfg, method)
+    if not cfg.resume and os.path.isdir(run_dir):
+        shutil.rmtree(run_dir)
+    settings = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg), default=str)).items()
+                if k not in _NOT_TRAINING}
+    settings.update(method=method, seeds=list(seeds))
+    path = os.path.join(run_dir, "online_settings.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        if diff:
+            shown = ", ".join(f"{k}: {old.get(k)!r} there, {settings.get(k)!r} now" for k in diff)
+            raise ConfigError(f"{run_dir} was started with other settings ({shown}); use another --tag or "
+                              "--run-dir, or --no-resume to start it again")
+    else:
+        os.makedirs(run_dir, exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(settings, f, indent=1)
+    ckpts = os.path.join(run_dir, "checkpoints")
+    return run_dir, os.path.isdir(ckpts) and any(d.isdigit() for d in os.listdir(ckpts))
+
+
+def logged_rows(run_dir: str, desc: str, history: list[dict]) -> list[dict]:
+    """Every training and evaluation row of the run: the trainer's CSVs (all calls, also those a
+    time limit or a kill cut short) and this call's `history`, which wins where both have a row."""
+    from opal_jax.train.logging import read_csv
+
+    rows = {}
+    for r in [r for name in (desc, f"{desc}_eval") if os.path.exists(p := os.path.join(run_dir, f"{name}.csv"))
+              for r in read_csv(p)] + list(history):
+        rows[(int(r["step"]), int(r["run"]), "eval/success" in r)] = {**r, "step": int(r["step"]), "run": int(r["run"])}
+    return sorted(rows.values(), key=lambda r: (r["step"], r["run"]))
+
+
 def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, dataset_fn=None) -> dict:
     from opal_jax.envs.hierarchical import HierarchicalParams
     from opal_jax.envs.registry import parse_name
@@ -216,8 +282,9 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
     t0 = time.time()
     init_fn, step_fn, data, sac_cfg, iterations = build(cfg, method, prim)
     eval_env = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward)
+    run_dir, resuming = prepare_run_dir(cfg, method, seeds)
     state = None
-    if method == "sac_bc":
+    if method == "sac_bc" and not resuming:  # a resumed run restores its actor from the checkpoint
         actor = bc_actor_params(cfg, sac_cfg, seeds, dataset_fn())
         state = init_runs(init_fn, seeds)
         from opal_jax.agents.sac import _adam
@@ -260,11 +327,12 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
     log_every = min(cfg.log_every, iterations)
     eval_every = max(1, iterations // cfg.evals)
     res = train(init_fn, step_fn, data, TrainConfig(num_steps=iterations, log_every=log_every, eval_every=eval_every,
+                                                    checkpoint_every=cfg.checkpoint_every,
                                                     progress=cfg.progress, desc=method,
                                                     time_limit_s=float(cfg.time_limit), eval_reserve_s=30.0),
-                seeds, eval_fn=eval_fn,
-                state=state)
-    rows = [r for r in res.history if "eval/success" in r]
+                seeds, eval_fn=eval_fn, state=state, run_dir=run_dir)
+    logged = logged_rows(run_dir, method, res.history)
+    rows = [r for r in logged if "eval/success" in r]
     steps = sorted({r["step"] for r in rows})
 
     def per_seed(key):
@@ -280,7 +348,7 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
                    "final_success_sampled_mean": float(np.mean([c[-1] for c in curve_sampled]))}
     flipped = {f"final_flipped{s}": [c[-1] for c in per_seed(f"eval/flipped{s}")]
                for s in ("", "_sampled") if rows and f"eval/flipped{s}" in rows[0]}
-    train_rows = [r for r in res.history if "critic_loss" in r]
+    train_rows = [r for r in logged if "critic_loss" in r]
     return {
         "method": method, "reward": cfg.reward, "seeds": seeds,
         "final_success": [c[-1] for c in curve_success],
@@ -294,7 +362,8 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         "train_curves": {k: [[r[k] for r in train_rows if r["run"] == i] for i in range(len(seeds))]
                          for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior")
                          if train_rows and k in train_rows[0]},
-        "iterations": iterations, "iterations_done": int(res.steps_done),
+        "iterations": iterations, "iterations_done": int(res.steps_done), "resumed_from": int(res.resumed_from),
+        "run_dir": run_dir,
         "stopped_by_time_limit": bool(res.steps_done < iterations), "updates_per_second": res.steps_per_second,
         "wall_clock_s": time.time() - t0,
     }
@@ -324,6 +393,16 @@ def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
     plt.close(fig)
 
 
+def previous_calls(path: str, r: dict) -> list[dict]:
+    """The `calls` of the results file at `path` if `r` resumed the run that wrote it (same run
+    dir), else [] (a fresh run starts the record again)."""
+    if r["resumed_from"] == 0 or not os.path.exists(path):
+        return []
+    with open(path) as f:
+        old = json.load(f)
+    return list(old.get("calls", [])) if old.get("run_dir") == r["run_dir"] else []
+
+
 def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
     from opal_jax.envs.registry import parse_name
 
@@ -347,6 +426,11 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
                  command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
         results[method] = r
         name = cfg.result_name(method)
+        r["calls"] = previous_calls(result_path(cfg.out, env_id, name), r) + [{
+            "resumed_from": r["resumed_from"], "iterations_reached": r["iterations_done"],
+            "wall_clock_s": r["wall_clock_s"], "time_limit_s": float(cfg.time_limit), "device": r["device"],
+            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}]
+        r["wall_clock_s_total"] = float(sum(c["wall_clock_s"] for c in r["calls"]))
         written[name] = write_results(cfg.out, env_id, name, r)
         sampled = f" (sampled policy: {r['final_success_sampled']})" if cfg.eval_sampled else ""
         print(f"[online] {name}: final success per seed {r['final_success']}{sampled} "

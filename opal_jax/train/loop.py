@@ -167,19 +167,24 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
+    # Orbax refuses zero-size arrays (an MJX model without actuator state has `data.act` of
+    # shape (n, 0)): they are saved as None and come back from the restore template.
+
     def save(self, step: int, state: Any) -> None:
+        state = jax.tree.map(lambda x: None if np.size(x) == 0 else x, state)
         self.manager.save(step, args=self._ocp.args.StandardSave(state))
         self.manager.wait_until_finished()
 
     def restore(self, step: int, like: Any) -> Any:
-        abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, like)
+        abstract = jax.tree.map(lambda x: None if np.size(x) == 0 else self._ocp.utils.to_shape_dtype_struct(x), like)
         try:
-            return self.manager.restore(step, args=self._ocp.args.StandardRestore(abstract))
+            restored = self.manager.restore(step, args=self._ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises several types for structure mismatches
             raise CheckpointError(
                 f"checkpoint {self.directory}/{step} does not match this run's state "
                 f"(different config, seeds or learner?): {e}"
             ) from e
+        return jax.tree.map(lambda empty, x: empty if x is None else x, like, restored)
 
     def close(self) -> None:
         self.manager.close()

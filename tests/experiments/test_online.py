@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import numpy as np
@@ -27,6 +28,8 @@ def test_bad_config():
         online.OnlineExpConfig(reward_scale=0.0)
     with pytest.raises(ConfigError):
         online.OnlineExpConfig(tag="a/b")
+    with pytest.raises(ConfigError):
+        online.OnlineExpConfig(checkpoint_every=-1)
     assert online.OnlineExpConfig(reward="dense", tag="kl0.01").result_name("sac_opal") == "sac_opal_dense_kl0.01"
     assert online.OnlineExpConfig(reward="sparse").result_name("sac") == "sac_sparse"
 
@@ -82,7 +85,7 @@ def test_tiny_cli_run(tmp_path):
     prim, data, _ = _tiny_inputs(tmp_path)
     out = tmp_path / "results"
     argv = _argv(TINY) + ["--methods", "sac_opal,sac_bc", "--dataset", data, "--primitives", prim, "--out", str(out),
-                            "--tag", "t1"]
+                            "--tag", "t1", "--run-dir", str(tmp_path / "runs")]
     assert online.main(argv) == 0
     for name, transitions_per_step in (("sac_opal_dense_t1", 5), ("sac_bc_dense_t1", 1)):
         r = json.loads((out / "pointmaze-umaze-diverse" / f"{name}.json").read_text())
@@ -96,12 +99,49 @@ def test_tiny_cli_run(tmp_path):
         assert np.all(np.isfinite(r["train_curves"]["critic_loss"]))
     assert (out / "pointmaze-umaze-diverse" / "online_dense_t1.png").exists()
     assert not (out / "pointmaze-umaze-diverse" / "sac_opal_dense.json").exists()  # the tag names the files
+    for name in ("sac_opal_dense_t1", "sac_bc_dense_t1"):  # each method's checkpoints and logs
+        assert (tmp_path / "runs" / name / "checkpoints").is_dir()
+        assert (tmp_path / "runs" / name / "online_settings.json").exists()
+
+
+@pytest.mark.slow
+def test_a_run_cut_by_the_time_limit_resumes_to_the_uninterrupted_result(tmp_path):
+    """A budget below one chunk: each call runs one chunk, checkpoints and evaluates; the same
+    command again resumes. Cut into two calls, sac_bc ends where one uninterrupted call ends."""
+    _, data, _ = _tiny_inputs(tmp_path)
+    base = _argv({**TINY, "env_steps": 60}) + ["--methods", "sac_bc", "--dataset", data, "--tag", "r"]  # 15 loop steps
+    whole = base + ["--out", str(tmp_path / "a"), "--run-dir", str(tmp_path / "ra")]
+    cut = base + ["--out", str(tmp_path / "b"), "--run-dir", str(tmp_path / "rb")]
+
+    def result(root):
+        return json.loads((tmp_path / root / "pointmaze-umaze-diverse" / "sac_bc_dense_r.json").read_text())
+
+    assert online.main(whole) == 0
+    assert online.main(cut + ["--time-limit", "1e-6"]) == 0
+    first = result("b")
+    assert first["iterations_done"] == 5 and first["stopped_by_time_limit"] and len(first["calls"]) == 1
+    assert online.main(cut) == 0  # the same command; the time limit is not a training setting
+    a, b = result("a"), result("b")
+    assert a["resumed_from"] == 0 and b["resumed_from"] == 5
+    assert a["iterations_done"] == b["iterations_done"] == 15 and not b["stopped_by_time_limit"]
+    assert [c["resumed_from"] for c in b["calls"]] == [0, 5] and [c["iterations_reached"] for c in b["calls"]] == [5, 15]
+    assert b["wall_clock_s_total"] == pytest.approx(sum(c["wall_clock_s"] for c in b["calls"]))
+    assert b["final_success"] == a["final_success"]
+    np.testing.assert_allclose(b["train_curves"]["critic_loss"], a["train_curves"]["critic_loss"], rtol=1e-6)
+    assert b["curves"]["loop_step"] == [5, 10, 15] and a["curves"]["loop_step"] == [10, 15]  # the cut's evaluation stays
+    with pytest.raises(ConfigError, match="other settings"):  # another training setting in that run dir
+        online.main(cut + ["--lr", "1e-3"])
+    other = online.OnlineExpConfig(**{**TINY, "env_steps": 60}, methods="sac_bc", dataset=data, tag="r", lr=1e-3,
+                                   run_dir=str(tmp_path / "rb"), resume=False)
+    run_dir, resuming = online.prepare_run_dir(other, "sac_bc", [0, 1])  # --no-resume: deleted, started again
+    assert not resuming and os.listdir(run_dir) == ["online_settings.json"]
+    assert json.loads((tmp_path / "rb" / "sac_bc_dense_r" / "online_settings.json").read_text())["lr"] == 1e-3
 
 
 def test_time_limit_stops_evaluates_and_reports(tmp_path):
     """A budget no chunk fits in: one chunk of loop steps runs, then the final evaluation."""
     _, _, ds = _tiny_inputs(tmp_path)
-    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6)
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, run_dir=str(tmp_path / "runs"))
     r = online.run_method(cfg, "sac_bc", [0, 1], dataset_fn=lambda: ds)
     assert r["iterations"] == 100 and r["iterations_done"] == 5 and r["stopped_by_time_limit"]
     assert r["curves"]["loop_step"] == [5] and len(r["final_success"]) == 2
@@ -112,7 +152,7 @@ def test_time_limit_stops_evaluates_and_reports(tmp_path):
 def test_sampled_evaluation_is_reported_next_to_the_deterministic_one(tmp_path):
     """--eval-sampled: a second success curve of the stochastic policy on the same episodes."""
     _, _, ds = _tiny_inputs(tmp_path)
-    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, eval_sampled=True)
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, eval_sampled=True, run_dir=str(tmp_path / "runs"))
     r = online.run_method(cfg, "sac_bc", [0, 1], dataset_fn=lambda: ds)
     sampled = np.asarray(r["curves"]["success_sampled"])
     assert sampled.shape == np.asarray(r["curves"]["success"]).shape == (2, 1)
@@ -120,12 +160,12 @@ def test_sampled_evaluation_is_reported_next_to_the_deterministic_one(tmp_path):
     assert r["final_success_sampled"] == list(sampled[:, -1])
 
 
-def test_plain_sac_runs_from_scratch_without_the_dataset():
+def test_plain_sac_runs_from_scratch_without_the_dataset(tmp_path):
     """The flat SAC baseline starts from random weights: it never asks for the dataset."""
     def no_dataset():
         raise AssertionError("plain SAC read the dataset")
 
-    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6)
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, run_dir=str(tmp_path / "runs"))
     r = online.run_method(cfg, "sac", [0, 1], dataset_fn=no_dataset)
     assert r["iterations_done"] == 5 and r["stopped_by_time_limit"]
     assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]

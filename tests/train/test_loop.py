@@ -123,6 +123,23 @@ def test_time_limit_stops_checkpoints_evaluates_and_resumes(tmp_path):
         TrainConfig(num_steps=10, time_limit_s=-1)
 
 
+def test_checkpoint_keeps_zero_size_leaves(tmp_path):
+    """Orbax refuses zero-size arrays (MJX's `data.act` without actuator state is (n, 0)): they
+    round-trip through the restore template, every other leaf through the checkpoint."""
+    from opal_jax.train.loop import Checkpointer
+
+    state = {"w": jnp.arange(6.0).reshape(2, 3), "act": jnp.zeros((2, 0)), "k": {"n": jnp.array([3, 4])}}
+    ckpt = Checkpointer(str(tmp_path / "checkpoints"))
+    ckpt.save(7, state)
+    like = jax.tree.map(jnp.zeros_like, state)
+    back = ckpt.restore(ckpt.latest_step(), like)
+    ckpt.close()
+    assert jax.tree.structure(back) == jax.tree.structure(state)
+    np.testing.assert_array_equal(back["w"], state["w"])
+    np.testing.assert_array_equal(back["k"]["n"], [3, 4])
+    assert back["act"].shape == (2, 0)
+
+
 def test_unstack():
     data, _ = toy.make_data()
     res = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1])
