@@ -635,12 +635,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     }
     path = os.path.join(results_dir, f"{tag}.json")
     # a resumed run keeps the record of the calls before it (same run dir): total wall-clock
-    prev_calls = []
-    if res.resumed_from > 0 and os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
-        if old.get("run_dir") == run_dir:
-            prev_calls = list(old.get("calls", []))
+    prev_calls = previous_calls(path, run_dir, res.resumed_from)
     payload["calls"] = prev_calls + [{"call": len(prev_calls) + 1, "resumed_from": int(res.resumed_from),
                                       "updates_reached": int(res.steps_done), "wall_clock_s": wall,
                                       "time_limit_s": float(cfg.time_limit), "device": device_name(),
@@ -651,6 +646,16 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     print(f"[offline] {spec.dataset_name} {tag}: success {100 * np.mean(final_success):.1f} +- "
           f"{100 * np.std(final_success):.1f}% over seeds {seeds} ({wall:.0f} s on {device_name()}) -> {path}")
     return payload
+
+
+def previous_calls(path: str, run_dir: str, resumed_from: int) -> list[dict]:
+    """The `calls` record of the results file at `path` if this call resumed (`resumed_from` > 0)
+    the run dir that wrote it, else [] (a fresh run starts the record again)."""
+    if resumed_from == 0 or not os.path.exists(path):
+        return []
+    with open(path) as f:
+        old = json.load(f)
+    return list(old.get("calls", [])) if old.get("run_dir") == run_dir else []
 
 
 def _json_default(o):

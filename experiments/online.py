@@ -258,8 +258,16 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
         os.makedirs(run_dir, exist_ok=True)
         with open(path, "w") as f:
             json.dump(settings, f, indent=1)
-    ckpts = os.path.join(run_dir, "checkpoints")
-    return run_dir, os.path.isdir(ckpts) and any(d.isdigit() for d in os.listdir(ckpts))
+    from opal_jax.train.loop import Checkpointer
+
+    ckpts = os.path.join(run_dir, "checkpoints")  # the directory train() resumes from
+    if not os.path.isdir(ckpts):
+        return run_dir, False
+    ckpt = Checkpointer(ckpts)
+    try:
+        return run_dir, ckpt.latest_step() is not None
+    finally:
+        ckpt.close()
 
 
 def logged_rows(run_dir: str, desc: str, history: list[dict]) -> list[dict]:
@@ -267,10 +275,15 @@ def logged_rows(run_dir: str, desc: str, history: list[dict]) -> list[dict]:
     time limit or a kill cut short) and this call's `history`, which wins where both have a row."""
     from opal_jax.train.logging import read_csv
 
+    logged = []
+    for name in (desc, f"{desc}_eval"):  # MetricsLogger's training and evaluation files
+        path = os.path.join(run_dir, f"{name}.csv")
+        if os.path.exists(path):
+            logged += read_csv(path)
     rows = {}
-    for r in [r for name in (desc, f"{desc}_eval") if os.path.exists(p := os.path.join(run_dir, f"{name}.csv"))
-              for r in read_csv(p)] + list(history):
-        rows[(int(r["step"]), int(r["run"]), "eval/success" in r)] = {**r, "step": int(r["step"]), "run": int(r["run"])}
+    for r in logged + list(history):  # later rows replace earlier ones with the same key
+        r = {**r, "step": int(r["step"]), "run": int(r["run"])}
+        rows[(r["step"], r["run"], "eval/success" in r)] = r
     return sorted(rows.values(), key=lambda r: (r["step"], r["run"]))
 
 
@@ -393,17 +406,8 @@ def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
     plt.close(fig)
 
 
-def previous_calls(path: str, r: dict) -> list[dict]:
-    """The `calls` of the results file at `path` if `r` resumed the run that wrote it (same run
-    dir), else [] (a fresh run starts the record again)."""
-    if r["resumed_from"] == 0 or not os.path.exists(path):
-        return []
-    with open(path) as f:
-        old = json.load(f)
-    return list(old.get("calls", [])) if old.get("run_dir") == r["run_dir"] else []
-
-
 def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
+    from experiments.offline import previous_calls
     from opal_jax.envs.registry import parse_name
 
     seeds = parse_seeds(cfg.seeds)
@@ -426,7 +430,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
                  command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
         results[method] = r
         name = cfg.result_name(method)
-        r["calls"] = previous_calls(result_path(cfg.out, env_id, name), r) + [{
+        r["calls"] = previous_calls(result_path(cfg.out, env_id, name), r["run_dir"], r["resumed_from"]) + [{
             "resumed_from": r["resumed_from"], "iterations_reached": r["iterations_done"],
             "wall_clock_s": r["wall_clock_s"], "time_limit_s": float(cfg.time_limit), "device": r["device"],
             "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}]

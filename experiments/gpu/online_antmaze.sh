@@ -5,8 +5,9 @@
 # PRETRAIN=... on the same warm machine, or carried in), plan "sac_opal:sparse:230 sac_opal:dense:230".
 # Each run is `online --time-limit <seconds>`: it stops in time, evaluates and writes its results
 # with the env steps reached, and checkpoints under runs/online/ (replay buffer included, ~1 GB
-# for 4 seeds: it cannot travel back), so the same plan again on a warm machine resumes each run. sac_bc needs the dataset (regenerated here unless data/ has it);
-# sac reads none (PRIMITIVES is then unused: any word).
+# for 4 seeds: it cannot travel back), so the same plan again on a warm machine resumes each run.
+# sac_bc needs the dataset (regenerated here unless data/ has it); sac reads none (PRIMITIVES is
+# then unused: any word).
 # An optional 4th field is more `online` arguments, commas for spaces, e.g.
 # "sac_opal:sparse:230:--kl-weight,0.001,--eval-sampled,--tag,kl0.001" (give a --tag, so the
 # run does not overwrite the default-settings results).
