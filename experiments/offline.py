@@ -3,7 +3,9 @@
     python -m opal_jax offline --env antmaze-medium-diverse --method cql_opal --seeds 0,1,2,3
 
 Pipeline of one call (every phase trains all seeds in one vmapped jit through train/loop.py,
-checkpointed under --run-dir and resumed from there when the call is repeated):
+checkpointed under --run-dir and resumed from there when the call is repeated; the run dir's
+offline_settings.json makes a call with other training settings under the same --tag fail
+instead of resuming; a larger --num-updates continues the run):
 
 1. data: `--dataset PATH`, else generated in-process by the D4RL "diverse" recipe
    (`envs/datagen.py`, deterministic given --data-seed), optionally saved with --save-dataset.
@@ -151,6 +153,12 @@ class OfflineConfig:
     """accelerators to spread the runs over: N or 'all' (seeds first, then each batch; 1 = no mesh)."""
     progress: bool = True
     """progress bars."""
+
+
+# settings that do not enter the trained state: a run dir resumes under any of them (a larger
+# --num-updates continues the run)
+_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "save_dataset", "run_dir", "results_dir",
+                 "tag", "time_limit", "eval_reserve", "devices", "progress")
 
 
 def parse_args(argv: list[str]) -> OfflineConfig:
@@ -516,13 +524,15 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     `data` = (Dataset, metadata) reuses an already loaded/generated dataset."""
     from opal_jax.data.relabel import flat_transitions, to_device
     from opal_jax.envs.registry import parse_name
-    from opal_jax.train.loop import TrainConfig, train
+    from opal_jax.train.loop import TrainConfig, check_settings, train
 
     cfg = resolve(cfg)
     spec = parse_name(cfg.env)
     tag = result_tag(cfg)
     run_dir = os.path.join(cfg.run_dir or os.path.join("runs", "offline", spec.dataset_name), tag)
-    os.makedirs(run_dir, exist_ok=True)
+    check_settings(run_dir, {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING},
+                   name="offline_settings.json", hint=f"use another --tag or --run-dir, or delete {run_dir} "
+                   "to start it again")
     seeds = list(cfg.seeds)
     n = len(seeds)
     t_start = time.time()

@@ -239,26 +239,15 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
     """(the method's run dir, whether it holds a checkpoint to resume from). The dir records the
     training settings it was started with (`online_settings.json`); another command under the
     same name is refused rather than resumed (`--no-resume` deletes the dir first)."""
+    from opal_jax.train.loop import Checkpointer, check_settings
+
     run_dir = method_run_dir(cfg, method)
     if not cfg.resume and os.path.isdir(run_dir):
         shutil.rmtree(run_dir)
-    settings = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg), default=str)).items()
-                if k not in _NOT_TRAINING}
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING}
     settings.update(method=method, seeds=list(seeds))
-    path = os.path.join(run_dir, "online_settings.json")
-    if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
-        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
-        if diff:
-            shown = ", ".join(f"{k}: {old.get(k)!r} there, {settings.get(k)!r} now" for k in diff)
-            raise ConfigError(f"{run_dir} was started with other settings ({shown}); use another --tag or "
-                              "--run-dir, or --no-resume to start it again")
-    else:
-        os.makedirs(run_dir, exist_ok=True)
-        with open(path, "w") as f:
-            json.dump(settings, f, indent=1)
-    from opal_jax.train.loop import Checkpointer
+    check_settings(run_dir, settings, name="online_settings.json",
+                   hint="use another --tag or --run-dir, or --no-resume to start it again")
 
     ckpts = os.path.join(run_dir, "checkpoints")  # the directory train() resumes from
     if not os.path.isdir(ckpts):

@@ -211,6 +211,25 @@ def _check_run_meta(run_dir: str, meta: dict) -> None:
         json.dump(meta, f, indent=1)
 
 
+def check_settings(run_dir: str, settings: dict, *, name: str = "settings.json", hint: str = "") -> None:
+    """Record an experiment's training settings in `run_dir/<name>` on its first call; on later
+    calls, raise ConfigError naming every setting that differs (a run dir resumes only the run it
+    was started as). `settings` must be JSON-able; `hint` ends the error message."""
+    settings = json.loads(json.dumps(settings, default=str))  # tuples -> lists, as read back
+    path = os.path.join(run_dir, name)
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        if diff:
+            shown = ", ".join(f"{k}: {old.get(k)!r} there, {settings.get(k)!r} now" for k in diff)
+            raise ConfigError(f"{run_dir} was started with other settings ({shown}){'; ' + hint if hint else ''}")
+        return
+    os.makedirs(run_dir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(settings, f, indent=1)
+
+
 def train(
     init_fn: Callable,
     step_fn: Callable,

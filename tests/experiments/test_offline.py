@@ -204,6 +204,9 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
     assert [c["updates_reached"] for c in done["calls"]] == [10, 40]  # both calls on record
     assert done["wall_clock_s_total"] == pytest.approx(sum(c["wall_clock_s"] for c in done["calls"]))
     assert "| bc | cpu" in table.render(res) and "| 40 | 2 |" in table.render(res)
+    # another training setting under the same tag is refused, not resumed; the results stay
+    assert cli([*argv, "--num-updates", "50", "--actor-lr", "0.01"]) == 2
+    assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done
 
 
 def test_relabel_all_samples_each_seeds_z_from_its_own_seed(tmp_path):

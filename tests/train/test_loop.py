@@ -12,7 +12,7 @@ import pytest
 
 from opal_jax.errors import CheckpointError, ConfigError
 from opal_jax.train.logging import read_csv
-from opal_jax.train.loop import TrainConfig, train, unstack
+from opal_jax.train.loop import TrainConfig, check_settings, train, unstack
 from tests.train import toy_learner as toy
 
 CFG = TrainConfig(num_steps=200, log_every=50, progress=False)
@@ -138,6 +138,14 @@ def test_checkpoint_keeps_zero_size_leaves(tmp_path):
     np.testing.assert_array_equal(back["w"], state["w"])
     np.testing.assert_array_equal(back["k"]["n"], [3, 4])
     assert back["act"].shape == (2, 0)
+
+
+def test_check_settings_records_the_first_call_and_refuses_other_settings(tmp_path):
+    run_dir = str(tmp_path / "run")
+    check_settings(run_dir, {"lr": 0.001, "hidden": (64, 64)}, name="s.json")
+    check_settings(run_dir, {"lr": 0.001, "hidden": (64, 64)}, name="s.json")  # same: resumes
+    with pytest.raises(ConfigError, match=r"lr: 0\.001 there, 0\.01 now.*new: None there, 1 now\); try X"):
+        check_settings(run_dir, {"lr": 0.01, "hidden": [64, 64], "new": 1}, name="s.json", hint="try X")
 
 
 def test_unstack():
