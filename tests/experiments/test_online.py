@@ -138,22 +138,15 @@ def test_a_run_cut_by_the_time_limit_resumes_to_the_uninterrupted_result(tmp_pat
     assert json.loads((tmp_path / "rb" / "sac_bc_dense_r" / "online_settings.json").read_text())["lr"] == 1e-3
 
 
-def test_time_limit_stops_evaluates_and_reports(tmp_path):
-    """A budget no chunk fits in: one chunk of loop steps runs, then the final evaluation."""
+def test_time_limit_stops_evaluates_and_reports_the_sampled_policy_too(tmp_path):
+    """A budget no chunk fits in: one chunk of loop steps runs, then the final evaluation; with
+    --eval-sampled, a second success curve of the stochastic policy on the same episodes."""
     _, _, ds = _tiny_inputs(tmp_path)
-    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, run_dir=str(tmp_path / "runs"))
+    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, eval_sampled=True, run_dir=str(tmp_path / "runs"))
     r = online.run_method(cfg, "sac_bc", [0, 1], dataset_fn=lambda: ds)
     assert r["iterations"] == 100 and r["iterations_done"] == 5 and r["stopped_by_time_limit"]
     assert r["curves"]["loop_step"] == [5] and len(r["final_success"]) == 2
     assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]  # 5 loop steps x 4 envs, flat actions
-    assert "success_sampled" not in r["curves"]
-
-
-def test_sampled_evaluation_is_reported_next_to_the_deterministic_one(tmp_path):
-    """--eval-sampled: a second success curve of the stochastic policy on the same episodes."""
-    _, _, ds = _tiny_inputs(tmp_path)
-    cfg = online.OnlineExpConfig(**TINY, time_limit=1e-6, eval_sampled=True, run_dir=str(tmp_path / "runs"))
-    r = online.run_method(cfg, "sac_bc", [0, 1], dataset_fn=lambda: ds)
     sampled = np.asarray(r["curves"]["success_sampled"])
     assert sampled.shape == np.asarray(r["curves"]["success"]).shape == (2, 1)
     assert np.all((sampled >= 0) & (sampled <= 1))
@@ -170,3 +163,4 @@ def test_plain_sac_runs_from_scratch_without_the_dataset(tmp_path):
     assert r["iterations_done"] == 5 and r["stopped_by_time_limit"]
     assert [c[-1] for c in r["curves"]["env_steps"]] == [20, 20]
     assert len(r["final_success"]) == 2 and np.all(np.isfinite(r["train_curves"]["critic_loss"]))
+    assert "success_sampled" not in r["curves"]  # without --eval-sampled
