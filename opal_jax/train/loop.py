@@ -214,7 +214,7 @@ def _check_run_meta(run_dir: str, meta: dict) -> None:
 def check_settings(run_dir: str, settings: dict, *, name: str = "settings.json", hint: str = "") -> None:
     """Record an experiment's training settings in `run_dir/<name>` on its first call; on later
     calls, raise ConfigError naming every setting that differs (a run dir resumes only the run it
-    was started as). `settings` must be JSON-able; `hint` ends the error message."""
+    was started as). Values JSON cannot hold are compared as their str; `hint` ends the error message."""
     settings = json.loads(json.dumps(settings, default=str))  # tuples -> lists, as read back
     path = os.path.join(run_dir, name)
     if os.path.exists(path):
