@@ -84,17 +84,12 @@ def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, hor
     the fraction of each seed's episodes that ended with the ant on its back.
     `trajectories=False` keeps only the first episode's xy (for callers that read the rates and
     `flipped` alone: the paths of every episode are not copied to the host)."""
-    from opal_jax.envs import eval as E
-
-    run = E.make_evaluator(env, policy, num_episodes, horizon=horizon, init_carry=init_carry,
-                           num_trajectories=num_episodes if details and trajectories else 1)
+    # an array carry is keyed by value; a callable one (a function of the env state) by identity
+    carry = init_carry if init_carry is None or callable(init_carry) and not hasattr(init_carry, "shape") \
+        else _Frozen(init_carry)
+    vrun = _seed_runner(env, policy, num_episodes, horizon, carry, details,
+                        num_episodes if details and trajectories else 1)
     keys = jnp.stack([jax.random.PRNGKey(key_offset + s) for s in seeds])
-
-    def one(params, key):
-        out = run(params, key)
-        return out if details else out["success"]
-
-    vrun = jax.jit(jax.vmap(one))
 
     def evaluate(stacked_params):
         out = jax.device_get(vrun(stacked_params, keys))
@@ -108,6 +103,40 @@ def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, hor
         return res
 
     return evaluate
+
+
+class _Frozen:
+    """A pytree of arrays (an initial policy carry) as a hashable key: equal when its structure,
+    shapes, dtypes and values are."""
+
+    def __init__(self, tree):
+        self.tree = tree
+        leaves, treedef = jax.tree.flatten(tree)
+        self.key = (treedef, tuple((np.shape(x), str(np.asarray(x).dtype), np.asarray(x).tobytes()) for x in leaves))
+
+    def __eq__(self, other):
+        return isinstance(other, _Frozen) and self.key == other.key
+
+    def __hash__(self):
+        return hash(self.key)
+
+
+@functools.lru_cache(maxsize=16)
+def _seed_runner(env, policy, num_episodes, horizon, carry, details, num_trajectories):
+    """jit(vmap over seeds) of one seed's evaluation, memoised: the same env and policy objects
+    with the same settings get the same jitted function back within a process, so its
+    compilation is reused (see train/loop.make_chunk_fn for why a new jit would compile again)."""
+    from opal_jax.envs import eval as E
+
+    run = E.make_evaluator(env, policy, num_episodes, horizon=horizon,
+                           init_carry=carry.tree if isinstance(carry, _Frozen) else carry,
+                           num_trajectories=num_trajectories)
+
+    def one(params, key):
+        out = run(params, key)
+        return out if details else out["success"]
+
+    return jax.jit(jax.vmap(one))
 
 
 def result_tag(method: str, suffix: str = "") -> str:

@@ -148,40 +148,46 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
 
 
 def build(cfg: OnlineExpConfig, method: str, prim=None):
-    """(init_fn, step_fn, data, sac_cfg, iterations, transitions_per_step) for one method."""
+    """(init_fn, step_fn, data, sac_cfg, iterations) for one method; `iterations` counts loop steps."""
+    from opal_jax.agents import sac
+    from opal_jax.envs.registry import parse_name
+
+    base = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward)
+    hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
+                        kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0, reward_scale=cfg.reward_scale)
+    latent = method == "sac_opal"
+    sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim if latent else base.action_size,
+                            squash=not latent, actor_hidden=tuple(cfg.actor_hidden),
+                            critic_hidden=tuple(cfg.critic_hidden), batch_size=cfg.batch_size)
+    fns = _online_fns(parse_name(cfg.env).env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg), hp,
+                      (prim.c, prim.latent_dim) if latent else None)
+    steps_per_transition = prim.c if latent else 1
+    iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
+    return (*fns, prim if latent else None, sac_cfg, iterations)
+
+
+@functools.lru_cache(maxsize=8)
+def _online_fns(env_name: str, reward: str, method: str, sac_cfg, online_cfg, hp, latent: tuple[int, int] | None):
+    """sac.make_online_fns for one setting, memoised: the same setting gets the same function
+    objects back within a process, so train/loop's memoised jit reuses their compilation (a
+    resume, the same experiment called again). `latent` = (c, dim z) for SAC+OPAL; the frozen
+    primitives themselves reach the step as train's `data`, not through these closures."""
     from opal_jax import primitives as P
     from opal_jax.agents import sac
     from opal_jax.envs.core import EpisodeWrapper
     from opal_jax.envs.hierarchical import LatentActionWrapper
-    from opal_jax.envs.registry import parse_name
 
-    spec = parse_name(cfg.env)
-    base = cached_env(spec.env_name, reward_type=cfg.reward)
+    base = cached_env(env_name, reward_type=reward)
     episodic = EpisodeWrapper(base, base.horizon)
-    hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
-                        kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0, reward_scale=cfg.reward_scale)
-    if method == "sac_opal":
-        env = LatentActionWrapper(episodic, P.decode_mode, prim.c, cfg.gamma, latent_size=prim.latent_dim)
-        sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim, squash=False,
-                                actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
-                                batch_size=cfg.batch_size)
-        steps_per_transition = prim.c
-        fns = sac.make_online_fns(
-            env, sac_cfg, _online_cfg(cfg), hparams=hp,
-            explore_fn=lambda data, obs, key: P.sample_prior(data, obs, key),
-            env_step_fn=lambda data, s, z: env.step(s, z, params=data),
-            prior_fn_of=lambda data: (lambda obs: P.prior(data, obs)))
-        data = prim
-    else:
-        sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=base.action_size, squash=True,
-                                actor_hidden=tuple(cfg.actor_hidden), critic_hidden=tuple(cfg.critic_hidden),
-                                batch_size=cfg.batch_size)
-        steps_per_transition = 1
-        fns = sac.make_online_fns(episodic, sac_cfg, _online_cfg(cfg), hparams=hp,
-                                  warmup_with_actor=(method == "sac_bc"))
-        data = None
-    iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
-    return (*fns, data, sac_cfg, iterations)
+    if latent is None:
+        return sac.make_online_fns(episodic, sac_cfg, online_cfg, hparams=hp, warmup_with_actor=(method == "sac_bc"))
+    c, latent_dim = latent
+    env = LatentActionWrapper(episodic, P.decode_mode, c, online_cfg.gamma, latent_size=latent_dim)
+    return sac.make_online_fns(
+        env, sac_cfg, online_cfg, hparams=hp,
+        explore_fn=lambda data, obs, key: P.sample_prior(data, obs, key),
+        env_step_fn=lambda data, s, z: env.step(s, z, params=data),
+        prior_fn_of=lambda data: (lambda obs: P.prior(data, obs)))
 
 
 def _online_cfg(cfg: OnlineExpConfig):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -103,12 +104,19 @@ def _in_mesh(mesh: Any):
     return contextlib.nullcontext() if mesh is None else jax.set_mesh(mesh)
 
 
+@functools.lru_cache(maxsize=16)
 def make_chunk_fn(step_fn: Callable, log_every: int, mesh: Any = None) -> Callable:
     """jit(chunk)(state, data, keys, start_step) -> (state, mean metrics per run).
 
     `start_step` is traced, so every chunk reuses one compilation. With a mesh, state and keys
     are split over 'seeds', data and metrics replicated; call the result inside
-    `jax.set_mesh(mesh)` so that `shard_batch` in `step_fn` sees the mesh when it is traced."""
+    `jax.set_mesh(mesh)` so that `shard_batch` in `step_fn` sees the mesh when it is traced.
+
+    Memoised on (step_fn, log_every, mesh): a later `train` in this process with the same
+    step_fn object (a resume, the same experiment called again) gets this jitted function back
+    and with it the compiled program. A new jit of the same code would be lowered again, and a
+    second lowering need not match the first byte for byte (JAX numbers and deduplicates its
+    private helper functions differently), so the persistent compilation cache would miss."""
 
     def one_run_step(state, data, key, step):
         return step_fn(state, data, jax.random.fold_in(key, step))
@@ -142,11 +150,19 @@ def init_runs(init_fn: Callable, seeds: Sequence[int], hparams: Any = None, mesh
             raise ConfigError(f"hparams has {n} rows but {len(seeds)} seeds were given: one seed per row")
         args = (keys, hparams)
     if mesh is None:
-        return jax.jit(jax.vmap(init_fn))(*args)
+        return _jit_init(init_fn)(*args)
     sharding.check_runs(mesh, len(seeds))
     runs = sharding.run_sharding(mesh)
     with _in_mesh(mesh):
-        return jax.jit(jax.vmap(init_fn), out_shardings=runs)(*sharding.place(args, runs))
+        return _jit_init(init_fn, runs)(*sharding.place(args, runs))
+
+
+@functools.lru_cache(maxsize=16)
+def _jit_init(init_fn: Callable, out_shardings: Any = None) -> Callable:
+    """jit(vmap(init_fn)), memoised like `make_chunk_fn`."""
+    if out_shardings is None:
+        return jax.jit(jax.vmap(init_fn))
+    return jax.jit(jax.vmap(init_fn), out_shardings=out_shardings)
 
 
 class Checkpointer:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -45,6 +46,12 @@ def test_iterations_count_low_level_steps():
                       config=OPALConfig(obs_dim=4, act_dim=2, c=5, latent_dim=2, hidden=8, gru_layers=1))
     assert online.build(cfg, "sac_opal", prim)[-1] == 20
     assert online.build(cfg, "sac", None)[-1] == 100
+    # the same setting builds the same function objects (train's memoised jit then reuses its
+    # compilation); another training setting builds new ones
+    init_fn, step_fn = online.build(cfg, "sac", None)[:2]
+    assert online.build(cfg, "sac", None)[:2] == (init_fn, step_fn)
+    assert online.build(dataclasses.replace(cfg, lr=1e-3), "sac", None)[1] is not step_fn
+    assert online.build(cfg, "sac_bc", None)[1] is not step_fn
 
 
 # One tiny setting for the CLI run and the time-limit test: the time-limit test's sac_bc then

@@ -53,11 +53,20 @@ def test_hparam_rows_are_vmapped():
         train(toy.init_with_hparams, toy.step_fn, data, CFG, seeds=[0, 1, 2], hparams=hp)
 
 
-def test_compiles_once():
+def test_compiles_once_and_a_second_train_reuses_the_compiled_chunk():
+    from opal_jax.train.loop import make_chunk_fn
+
     data, _ = toy.make_data()
+    make_chunk_fn.cache_clear()  # other tests in this process may have traced toy.step_fn already
     toy.TRACES["step"] = 0
-    train(toy.init_fn, toy.step_fn, data, TrainConfig(num_steps=500, log_every=50, progress=False), seeds=[0, 1])
+    cfg = TrainConfig(num_steps=500, log_every=50, progress=False)
+    first = train(toy.init_fn, toy.step_fn, data, cfg, seeds=[0, 1])
+    assert toy.TRACES["step"] == 1  # 10 chunks, one trace
+    again = train(toy.init_fn, toy.step_fn, data, cfg, seeds=[0, 1])  # the same step_fn: memoised jit
     assert toy.TRACES["step"] == 1
+    np.testing.assert_array_equal(np.asarray(again.state.w), np.asarray(first.state.w))
+    train(toy.init_fn, toy.step_fn, data, TrainConfig(num_steps=100, log_every=25, progress=False), seeds=[0, 1])
+    assert toy.TRACES["step"] == 2  # another chunk length is another program
 
 
 def test_resume_equals_uninterrupted(tmp_path):
