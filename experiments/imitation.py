@@ -84,10 +84,7 @@ def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, hor
     the fraction of each seed's episodes that ended with the ant on its back.
     `trajectories=False` keeps only the first episode's xy (for callers that read the rates and
     `flipped` alone: the paths of every episode are not copied to the host)."""
-    # an array carry is keyed by value; a callable one (a function of the env state) by identity
-    carry = init_carry if init_carry is None or callable(init_carry) and not hasattr(init_carry, "shape") \
-        else _Frozen(init_carry)
-    vrun = _seed_runner(env, policy, num_episodes, horizon, carry, details,
+    vrun = _seed_runner(env, policy, num_episodes, horizon, None if init_carry is None else _Frozen(init_carry), details,
                         num_episodes if details and trajectories else 1)
     keys = jnp.stack([jax.random.PRNGKey(key_offset + s) for s in seeds])
 
@@ -106,19 +103,24 @@ def make_seed_evaluator(env, policy, seeds: list[int], num_episodes: int, *, hor
 
 
 class _Frozen:
-    """A pytree of arrays (an initial policy carry) as a hashable key: equal when its structure,
-    shapes, dtypes and values are."""
+    """An initial policy carry (a pytree of arrays, or a function of the env state) as a hashable
+    key: equal when the structure is and every leaf is, arrays by shape, dtype and values,
+    functions by identity."""
 
     def __init__(self, tree):
         self.tree = tree
         leaves, treedef = jax.tree.flatten(tree)
-        self.key = (treedef, tuple((np.shape(x), str(np.asarray(x).dtype), np.asarray(x).tobytes()) for x in leaves))
+        self.key = (treedef, tuple(x if callable(x) else _array_key(np.asarray(x)) for x in leaves))
 
     def __eq__(self, other):
         return isinstance(other, _Frozen) and self.key == other.key
 
     def __hash__(self):
         return hash(self.key)
+
+
+def _array_key(x: np.ndarray) -> tuple:
+    return x.shape, str(x.dtype), x.tobytes()
 
 
 @functools.lru_cache(maxsize=16)
@@ -129,7 +131,7 @@ def _seed_runner(env, policy, num_episodes, horizon, carry, details, num_traject
     from opal_jax.envs import eval as E
 
     run = E.make_evaluator(env, policy, num_episodes, horizon=horizon,
-                           init_carry=carry.tree if isinstance(carry, _Frozen) else carry,
+                           init_carry=None if carry is None else carry.tree,
                            num_trajectories=num_trajectories)
 
     def one(params, key):

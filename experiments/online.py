@@ -152,14 +152,15 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
     from opal_jax.agents import sac
     from opal_jax.envs.registry import parse_name
 
-    base = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward)
+    env_name = parse_name(cfg.env).env_name
+    base = cached_env(env_name, reward_type=cfg.reward)
     hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
                         kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0, reward_scale=cfg.reward_scale)
     latent = method == "sac_opal"
     sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim if latent else base.action_size,
                             squash=not latent, actor_hidden=tuple(cfg.actor_hidden),
                             critic_hidden=tuple(cfg.critic_hidden), batch_size=cfg.batch_size)
-    fns = _online_fns(parse_name(cfg.env).env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg), hp,
+    fns = _online_fns(env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg), hp,
                       (prim.c, prim.latent_dim) if latent else None)
     steps_per_transition = prim.c if latent else 1
     iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))

@@ -3,11 +3,11 @@
 Several tests compile the same program twice on purpose (a run, then its resume; a CLI call,
 then the same call again). Where the second call reuses the first one's jitted function (the
 memoised jits of train/loop.make_chunk_fn and of experiments/online.py and imitation.py), the
-program is not compiled again at all. Where it builds a new jit of the same code, the cache can
-serve it only if the new lowering is byte-identical, which JAX does not promise (its private
-helper functions may be numbered or deduplicated differently); it then is, at best, a disk read.
-The cache lives in pytest's session temp dir, so every session (CI's clean clone included)
-starts empty and no test can pass on another session's compiled code. `make test` runs two pytest-xdist workers
+program is not compiled again at all. Where it builds a new jit of the same code, this cache
+serves it (a disk read) only if the new lowering is byte-identical, which JAX does not promise:
+its private helper functions may be numbered or deduplicated differently. The cache lives in
+pytest's session temp dir, so every session (CI's clean clone included) starts empty and no
+test can pass on another session's compiled code. `make test` runs two pytest-xdist workers
 with `--dist loadfile`: each worker has its own cache, and the tests of one file (where such
 pairs live) stay on one worker.
 """

@@ -37,6 +37,19 @@ def test_seed_evaluator_details_return_the_same_rates_and_each_episodes_path():
     np.testing.assert_allclose(short["xy"][:, 0], xy[:, 0])  # the same first episode
 
 
+def test_evaluator_memo_keys_a_carry_by_value_and_a_carry_function_by_identity():
+    from opal_jax.envs.hierarchical import HierarchicalCarry
+
+    def carry(z):
+        return imitation._Frozen(HierarchicalCarry(z=jnp.full(2, z), t=jnp.zeros((), jnp.int32)))
+
+    assert carry(0.0) == carry(0.0) and hash(carry(0.0)) == hash(carry(0.0))  # new arrays, same values
+    assert carry(0.0) != carry(1.0)
+    fn = lambda state: state
+    assert imitation._Frozen(fn) == imitation._Frozen(fn)
+    assert imitation._Frozen(fn) != imitation._Frozen(lambda state: state)
+
+
 def test_demo_windows_cover_every_offset():
     rng = np.random.default_rng(0)
     lengths, c = [13, 10, 25], 10
