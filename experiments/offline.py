@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -339,9 +340,28 @@ def _stack(trees):
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
 
+@functools.lru_cache(maxsize=8)
+def _finetune_step(pcfg, batch_size: int):
+    """The fine-tuning step (latent BC of the decoder on D_lo), memoised on (primitive config,
+    batch) so a repeated call in one process reuses its compilation."""
+    from opal_jax.agents import bc, opal
+
+    log_prob = lambda dec, o, z, a: opal.action_log_prob({"decoder": dec}, pcfg, o, z, a)
+
+    def step_fn(state: RunState, data: StackedLowLevel, key):
+        pick = jax.random.randint(key, (batch_size,), 0, data.index.shape[0])
+        idx = data.index[pick]
+        batch = shard_batch((data.observations[idx], data.actions[idx], data.mask[pick],
+                             data.z[state.data_index, pick]))
+        learner, metrics = bc.latent_update(state.learner, batch, log_prob)
+        return state.replace(learner=learner), metrics
+
+    return step_fn
+
+
 def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_dir: str, seeds):
     """Latent BC of every seed's primitive policy on its D_lo, all seeds in one vmapped jit."""
-    from opal_jax.agents import bc, opal
+    from opal_jax.agents import bc
     from opal_jax.train.loop import TrainConfig, train
 
     pcfg = prims[0].config
@@ -351,17 +371,7 @@ def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_
         decoders = jax.tree.map(lambda x: jnp.repeat(x, n, 0), decoders)
     if not cfg.finetune_updates:
         return decoders
-    log_prob = lambda dec, o, z, a: opal.action_log_prob({"decoder": dec}, pcfg, o, z, a)
-    B = int(cfg.finetune_batch)
-
-    def step_fn(state: RunState, data: StackedLowLevel, key):
-        pick = jax.random.randint(key, (B,), 0, data.index.shape[0])
-        idx = data.index[pick]
-        batch = shard_batch((data.observations[idx], data.actions[idx], data.mask[pick],
-                             data.z[state.data_index, pick]))
-        learner, metrics = bc.latent_update(state.learner, batch, log_prob)
-        return state.replace(learner=learner), metrics
-
+    step_fn = _finetune_step(pcfg, int(cfg.finetune_batch))
     learners = jax.vmap(lambda d: bc.init_latent(d, cfg.primitive_lr))(decoders)
     state = RunState(data_index=data_rows(n, S), learner=learners)
     tc = TrainConfig(num_steps=int(cfg.finetune_updates), log_every=min(cfg.log_every, cfg.finetune_updates),
@@ -378,7 +388,7 @@ def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: 
     """-> (init_fn(key, data_index), update_fn(state, batch, key), policy_params(state),
     act(policy_params, obs)), and the learner's static config and hyperparameters, for the chosen
     method. CQL+OPAL's task policy is bounded by `z_scales[data_index]`: each set of primitives
-    has its own latent box."""
+    has its own latent box. The same setting gets the same function objects back (`_learner_fns`)."""
     from opal_jax.agents import bc, cql, iql
 
     if cfg.method in ("cql", "cql_opal", "cql_opal_c1"):
@@ -390,30 +400,53 @@ def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: 
         hp = cql.CQLHparams(actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
                             discount=cfg.discount ** (cfg.c if latent else 1), cql_weight=cfg.cql_weight,
                             target_gap=cfg.target_gap, reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
-        actor, _ = cql.networks(lcfg)
-        scales = jnp.asarray(z_scales if latent else (1.0,), jnp.float32)
-        return (lambda key, i: cql.init(key, lcfg, hp.replace(action_scale=scales[i])),
-                lambda s, b, k: cql.update(s, b, k, lcfg),
-                lambda s: (s.actor_params, s.hparams.action_scale),
-                lambda p, o: cql.policy(actor, p[0], o, p[1]).mode(), lcfg, hp)
-    if cfg.method == "iql":
+        kind = "cql"
+    elif cfg.method == "iql":
         lcfg = iql.IQLConfig(obs_dim=obs_dim, action_dim=action_dim, actor_hidden=tuple(cfg.actor_hidden),
                              critic_hidden=tuple(cfg.critic_hidden), batch_size=int(cfg.batch_size),
                              actor_decay_steps=int(cfg.num_updates))
         hp = iql.IQLHparams(actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, value_lr=cfg.critic_lr,
                             discount=cfg.discount, expectile=cfg.expectile, beta=cfg.beta,
                             reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
-        actor, _, _ = iql.networks(lcfg)
-        return (lambda key, i: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
-                lambda s: s.actor_params, lambda p, o: jnp.clip(actor.apply(p, o).mode(), -1.0, 1.0), lcfg, hp)
-    if cfg.method == "bc":
+        kind = "iql"
+    elif cfg.method == "bc":
         lcfg = bc.BCConfig(obs_dim=obs_dim, action_dim=action_dim, hidden=tuple(cfg.actor_hidden),
                            batch_size=int(cfg.batch_size))
         hp = bc.BCHparams(lr=cfg.actor_lr)
-        net = bc.policy_net(lcfg)
-        return (lambda key, i: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
-                lambda s: s.params, lambda p, o: net.apply(p, o).mode(), lcfg, hp)
-    raise ConfigError(f"unknown method {cfg.method!r}")
+        kind = "bc"
+    else:
+        raise ConfigError(f"unknown method {cfg.method!r}")
+    scales = tuple(float(x) for x in z_scales) if latent else (1.0,)
+    return (*_learner_fns(kind, lcfg, hp, scales), lcfg, hp)
+
+
+@functools.lru_cache(maxsize=16)
+def _learner_fns(kind: str, lcfg, hp, z_scales: tuple[float, ...]):
+    """The four learner functions of `build_learner`, memoised on the setting: a resume or a
+    repeated `run` in one process gets the same objects back, so train/loop's memoised jits
+    (keyed on the step and init functions built from these) reuse their compilations."""
+    from opal_jax.agents import bc, cql, iql
+
+    if kind == "cql":
+        actor, _ = cql.networks(lcfg)
+        scales = jnp.asarray(z_scales, jnp.float32)
+        return (lambda key, i: cql.init(key, lcfg, hp.replace(action_scale=scales[i])),
+                lambda s, b, k: cql.update(s, b, k, lcfg),
+                lambda s: (s.actor_params, s.hparams.action_scale),
+                lambda p, o: cql.policy(actor, p[0], o, p[1]).mode())
+    if kind == "iql":
+        actor, _, _ = iql.networks(lcfg)
+        return (lambda key, i: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
+                lambda s: s.actor_params, lambda p, o: jnp.clip(actor.apply(p, o).mode(), -1.0, 1.0))
+    net = bc.policy_net(lcfg)
+    return (lambda key, i: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
+            lambda s: s.params, lambda p, o: net.apply(p, o).mode())
+
+
+@functools.lru_cache(maxsize=16)
+def run_state_init(init_one):
+    """init_fn(key, data_index) -> RunState around a learner initialiser (memoised like it)."""
+    return lambda key, data_index: RunState(data_index=data_index, learner=init_one(key, data_index))
 
 
 def _mesh(cfg: OfflineConfig, runs: int):
@@ -423,6 +456,7 @@ def _mesh(cfg: OfflineConfig, runs: int):
     return mesh_from_flags(parse_devices(cfg.devices), runs=runs)
 
 
+@functools.lru_cache(maxsize=16)
 def stacked_step_fn(update_fn, batch_size: int):
     """step_fn over per-seed stacked D_hi: sample rows, take this run's z, update."""
     from opal_jax.data.relabel import Transitions
@@ -439,6 +473,7 @@ def stacked_step_fn(update_fn, batch_size: int):
     return step_fn
 
 
+@functools.lru_cache(maxsize=16)
 def flat_step_fn(update_fn, batch_size: int):
     from opal_jax.data.relabel import sample_transitions
 
@@ -456,11 +491,20 @@ def flat_step_fn(update_fn, batch_size: int):
 def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
     """-> evaluate(params_stacked, key) -> dict of (S, ...) arrays; one jit over all seeds.
     params_stacked = actor params (flat) or HierarchicalParams(task, primitive) (cql_opal)."""
-    from opal_jax.envs import eval as ev
-    from opal_jax.envs.registry import make_env, parse_name
+    from opal_jax.envs.registry import parse_name
 
-    env = make_env(parse_name(cfg.env).env_name)
-    E = int(cfg.eval_episodes)
+    return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config)
+
+
+@functools.lru_cache(maxsize=16)
+def _evaluator(env_name: str, episodes: int, act, prim_config):
+    """`make_evaluator`, memoised on (env, episodes, act, primitive config): `act` comes from
+    `_learner_fns`, so the same setting gets the same jitted evaluator back."""
+    from opal_jax.envs import eval as ev
+    from opal_jax.envs.registry import make_env
+
+    env = make_env(env_name)
+    E = episodes
     if prim_config is not None:
         from opal_jax.agents import opal
         from opal_jax.envs.hierarchical import hierarchical_policy
@@ -582,9 +626,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         eval_params = lambda state: actor_of(state.learner)
         extra.update(num_transitions_used=int(data.observations.shape[0]))
 
-    def init_fn(key, data_index):
-        return RunState(data_index=data_index, learner=init_one(key, data_index))
-
+    init_fn = run_state_init(init_one)
     eval_log: dict[int, dict] = {}
     eval_seconds: list[float] = []
     eval_key = jax.random.PRNGKey(cfg.eval_seed)

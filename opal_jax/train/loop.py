@@ -157,6 +157,21 @@ def init_runs(init_fn: Callable, seeds: Sequence[int], hparams: Any = None, mesh
         return _jit_init(init_fn, runs)(*sharding.place(args, runs))
 
 
+def settle(state: Any) -> Any:
+    """The state with the jit signature a checkpoint restore gives it: strong dtypes (a restore
+    drops weak types) and arrays committed to their device (a restore commits them). A fresh
+    and a resumed state then hit the same compiled chunk and evaluator; otherwise a weak type
+    retraces and an uncommitted array recompiles them."""
+    def one(x):
+        if not isinstance(x, jax.Array):
+            return x
+        if x.aval.weak_type:
+            x = jnp.asarray(x, x.dtype)
+        return x if x.committed else jax.device_put(x, next(iter(x.devices())))
+
+    return jax.tree.map(one, state)
+
+
 @functools.lru_cache(maxsize=16)
 def _jit_init(init_fn: Callable, out_shardings: Any = None) -> Callable:
     """jit(vmap(init_fn)), memoised like `make_chunk_fn`."""
@@ -295,6 +310,7 @@ def train(
             state = ckpt.restore(latest, state)
             start = int(latest)
         logger = MetricsLogger(run_dir, cfg.desc, tensorboard=cfg.tensorboard, truncate_after=start)
+    state = settle(state)
 
     chunk = make_chunk_fn(step_fn, cfg.log_every, mesh=mesh)
     if mesh is None:

@@ -303,3 +303,31 @@ def test_cql_opal_seed_with_its_own_bound_in_a_vmap_equals_its_solo_run():
     np.testing.assert_allclose(a_many[1], act_s(params_of_s(solo), obs), rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(a_many[1]))) <= 1.0 and float(jnp.max(jnp.abs(a_many[0]))) <= 4.0
     assert float(jnp.max(jnp.abs(a_many[0]))) > 1.0  # seed 0's box really is wider
+
+
+def test_the_same_setting_builds_the_same_functions_so_a_resume_reuses_its_compilation():
+    """build_learner, the step and init wrappers, the evaluator and the fine-tuning step are
+    memoised on their setting: train/loop's jit memo is keyed on these function objects, so a
+    second `run` with the same training flags (a resume in one process) compiles nothing new.
+    Flags that do not train (time limit, tag) share them; a training flag gets new ones."""
+    from opal_jax.agents.opal import OPALConfig
+
+    cfg = offline.resolve(offline.parse_args(["--method", "cql_opal", "--latent-dim", "2", "--eval-episodes", "2"]))
+    init, update, _, act, _, _ = offline.build_learner(cfg, 3, 2, latent=True, z_scales=[4.0, 1.0])
+    cut = dataclasses.replace(cfg, time_limit=5.0, tag="other")
+    again = offline.build_learner(cut, 3, 2, latent=True, z_scales=(4.0, 1.0))
+    assert again[:4] == offline.build_learner(cfg, 3, 2, latent=True, z_scales=[4.0, 1.0])[:4]
+    assert (again[0], again[1], again[3]) == (init, update, act)
+    assert offline.run_state_init(init) is offline.run_state_init(again[0])
+    assert offline.stacked_step_fn(update, 16) is offline.stacked_step_fn(again[1], 16)
+    assert offline.stacked_step_fn(update, 32) is not offline.stacked_step_fn(update, 16)
+    pcfg = OPALConfig(obs_dim=3, act_dim=2, c=4, latent_dim=2, hidden=8, gru_layers=1)
+    assert offline.make_evaluator(cfg, act, prim_config=pcfg)[0] is offline.make_evaluator(
+        cut, again[3], prim_config=dataclasses.replace(pcfg))[0]
+    assert offline._finetune_step(pcfg, 8) is offline._finetune_step(dataclasses.replace(pcfg), 8)
+    # another training setting: new functions (and so a new compilation)
+    other = offline.build_learner(dataclasses.replace(cfg, critic_lr=1e-3), 3, 2, latent=True, z_scales=[4.0, 1.0])
+    assert other[1] is not update and other[0] is not init
+    assert offline.build_learner(cfg, 3, 2, latent=True, z_scales=[2.0, 1.0])[0] is not init
+    assert offline.make_evaluator(dataclasses.replace(cfg, eval_episodes=3), act, prim_config=pcfg)[0] is not \
+        offline.make_evaluator(cfg, act, prim_config=pcfg)[0]

@@ -12,7 +12,7 @@ import pytest
 
 from opal_jax.errors import CheckpointError, ConfigError
 from opal_jax.train.logging import read_csv
-from opal_jax.train.loop import TrainConfig, check_settings, train, unstack
+from opal_jax.train.loop import TrainConfig, check_settings, make_chunk_fn, train, unstack
 from tests.train import toy_learner as toy
 
 CFG = TrainConfig(num_steps=200, log_every=50, progress=False)
@@ -54,8 +54,6 @@ def test_hparam_rows_are_vmapped():
 
 
 def test_compiles_once_and_a_second_train_reuses_the_compiled_chunk():
-    from opal_jax.train.loop import make_chunk_fn
-
     data, _ = toy.make_data()
     make_chunk_fn.cache_clear()  # other tests in this process may have traced toy.step_fn already
     toy.TRACES["step"] = 0
@@ -67,6 +65,38 @@ def test_compiles_once_and_a_second_train_reuses_the_compiled_chunk():
     np.testing.assert_array_equal(np.asarray(again.state.w), np.asarray(first.state.w))
     train(toy.init_fn, toy.step_fn, data, TrainConfig(num_steps=100, log_every=25, progress=False), seeds=[0, 1])
     assert toy.TRACES["step"] == 2  # another chunk length is another program
+
+
+def test_settle_gives_a_fresh_state_the_signature_of_a_restored_one():
+    from opal_jax.train.loop import settle
+
+    fresh = {"lr": jax.vmap(lambda i: 0.5 + 0 * i)(jnp.arange(2)), "w": jnp.ones(3), "n": np.int32(4)}
+    assert fresh["lr"].aval.weak_type and not fresh["w"].committed
+    out = settle(fresh)
+    assert not out["lr"].aval.weak_type and out["lr"].dtype == jnp.float32
+    assert out["lr"].committed and out["w"].committed
+    np.testing.assert_array_equal(np.asarray(out["lr"]), [0.5, 0.5])
+    assert out["n"] is fresh["n"]  # not a jax array: left alone
+
+
+def test_a_fresh_and_a_restored_state_share_one_compiled_chunk(tmp_path, caplog):
+    """settle() in train: the first chunk of a fresh run, its later chunks and a resumed run's
+    chunks all run one compiled program (a jit compiles again for a weak type or for an
+    uncommitted array where a committed one was, which is what a restore gives)."""
+    data, _ = toy.make_data()
+    make_chunk_fn.cache_clear()
+    run_dir = str(tmp_path / "run")
+
+    def compiles():
+        return sum("Compiling jit(chunk)" in r.getMessage() for r in caplog.records)
+
+    with caplog.at_level("WARNING"), jax.log_compiles():
+        train(toy.init_fn, toy.step_fn, data, TrainConfig(num_steps=60, log_every=30, progress=False),
+              seeds=[0, 1], run_dir=run_dir)
+        assert compiles() == 1
+        res = train(toy.init_fn, toy.step_fn, data, TrainConfig(num_steps=90, log_every=30, progress=False),
+                    seeds=[0, 1], run_dir=run_dir)
+    assert res.resumed_from == 60 and compiles() == 1
 
 
 def test_resume_equals_uninterrupted(tmp_path):
