@@ -12,6 +12,7 @@ averaged over the batch. `OPALConfig` holds static choices (shapes, widths: clos
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -73,6 +74,9 @@ class OPALConfig:
             raise ConfigError(f"OPALConfig.action_dist must be 'clipped' or 'tanh', got {self.action_dist!r}")
         for name in ("action_low", "action_high"):
             v = getattr(self, name)
+            if not isinstance(v, (int, float, tuple)) and hasattr(v, "__len__"):  # a list or an array:
+                v = tuple(float(x) for x in v)  # hashable, as the memoised builders key on the config
+                object.__setattr__(self, name, v)
             if isinstance(v, tuple) and len(v) != self.act_dim:
                 raise ConfigError(f"OPALConfig.{name} has {len(v)} entries, act_dim is {self.act_dim}")
         if not all(lo < hi for lo, hi in zip(_per_dim(self.action_low, self.act_dim),
@@ -251,8 +255,11 @@ def update(state: OPALState, batch, key: jax.Array, cfg: OPALConfig):
     return state.replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
 
+@functools.lru_cache(maxsize=16)
 def make_step_fn(cfg: OPALConfig):
-    """step_fn(state, data: DeviceData, key) -> (state, metrics): sample a batch, update."""
+    """step_fn(state, data: DeviceData, key) -> (state, metrics): sample a batch, update.
+    Memoised on `cfg`: the same config gets the same function back, so train/loop's memoised
+    jit reuses its compilation (a resume, a second `pretrain` in one process)."""
     from opal_jax.data.windows import sample_windows
     from opal_jax.train.sharding import shard_batch
 
@@ -264,6 +271,13 @@ def make_step_fn(cfg: OPALConfig):
         return update(state, batch, k_z, cfg)
 
     return step_fn
+
+
+@functools.lru_cache(maxsize=16)
+def make_init_fn(cfg: OPALConfig):
+    """init_fn(key, hparams) -> OPALState for `train` (hparams vmapped per run), memoised like
+    `make_step_fn`."""
+    return lambda key, hp: init(key, cfg, hp)
 
 
 def evaluate(state_or_params, cfg: OPALConfig, batch, key: jax.Array | None = None) -> dict:

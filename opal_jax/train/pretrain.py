@@ -13,6 +13,7 @@ primitives of run i are saved to `<run_dir>/primitives/seed_<s>` and the plots n
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -140,11 +141,15 @@ def _val_batch(val_ds, c: int, max_windows: int):
     return jax.tree.map(jnp.asarray, all_windows(val_ds, c, starts=starts))
 
 
+@functools.lru_cache(maxsize=16)
+def _val_runner(cfg: opal.OPALConfig):
+    """jit(params_stacked, batch) -> validation metrics per run, memoised on the config."""
+    return jax.jit(lambda params, batch: jax.vmap(lambda p: opal.evaluate(p, cfg, batch))(params))
+
+
 def make_eval_fn(cfg: opal.OPALConfig, val_batch):
     """eval_fn(stacked_state, step) -> {'val_nll', 'val_kl', 'val_nll_per_step'}, each (runs,)."""
-    @jax.jit
-    def run(params, batch):
-        return jax.vmap(lambda p: opal.evaluate(p, cfg, batch))(params)
+    run = _val_runner(cfg)
 
     def eval_fn(state, step):
         m = run(state.params, val_batch)
@@ -235,9 +240,7 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
         hparams = opal.OPALHParams(lr=jnp.full((n,), config.lr, jnp.float32),
                                    beta=jnp.full((n,), config.beta, jnp.float32))
 
-    def init_fn(key, hp):
-        return opal.init(key, cfg, hp)
-
+    init_fn = opal.make_init_fn(cfg)
     state = None
     start_params = _start_params(config.init_from, cfg)
     if start_params is not None:

@@ -1,6 +1,8 @@
 """OPAL learner: objective, masking, static/tunable config, and its runs through train/loop.py
 (compiles once, seed i of a vmapped sweep == solo seed i, resume == uninterrupted)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,6 +154,20 @@ def test_bad_config_and_batch_raise_clear_errors():
     state = _init(jax.random.key(0), CFG)
     with pytest.raises(ConfigError, match="obs_dim=3"):
         _evaluate(state, CFG, _batch().replace(observations=jnp.zeros((8, 3, 5))))
+
+
+def test_array_bounds_become_tuples_and_one_config_builds_one_step_fn():
+    """A list or array bound is stored as a tuple of floats, so the config hashes; the memoised
+    builders then return the same step/init function for equal configs (train/loop's jit memo
+    reuses its compilation) and another one for another config."""
+    a = opal.OPALConfig(obs_dim=3, act_dim=2, action_low=np.array([-1.0, -2.0]), action_high=[1, 2])
+    assert a.action_low == (-1.0, -2.0) and a.action_high == (1.0, 2.0)
+    b = opal.OPALConfig(obs_dim=3, act_dim=2, action_low=(-1.0, -2.0), action_high=(1.0, 2.0))
+    assert hash(a) == hash(b) and opal.make_step_fn(a) is opal.make_step_fn(b)
+    assert opal.make_init_fn(a) is opal.make_init_fn(b)
+    assert opal.make_step_fn(dataclasses.replace(b, batch_size=7)) is not opal.make_step_fn(b)
+    with pytest.raises(ConfigError, match="action_high"):
+        opal.OPALConfig(obs_dim=3, act_dim=2, action_high=np.ones(3))
 
 
 # ------------------------------------------------------------------ through train/loop.py
