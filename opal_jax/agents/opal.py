@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -74,8 +75,11 @@ class OPALConfig:
             raise ConfigError(f"OPALConfig.action_dist must be 'clipped' or 'tanh', got {self.action_dist!r}")
         for name in ("action_low", "action_high"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float, tuple)) and hasattr(v, "__len__"):  # a list or an array:
-                v = tuple(float(x) for x in v)  # hashable, as the memoised builders key on the config
+            if not isinstance(v, tuple):  # a float, or a tuple of floats for a list or an array, so
+                try:  # the config hashes (the memoised builders key on it)
+                    v = float(v) if np.ndim(v) == 0 else tuple(float(x) for x in v)
+                except (TypeError, ValueError):
+                    raise ConfigError(f"OPALConfig.{name} must be a float or act_dim floats, got {v!r}") from None
                 object.__setattr__(self, name, v)
             if isinstance(v, tuple) and len(v) != self.act_dim:
                 raise ConfigError(f"OPALConfig.{name} has {len(v)} entries, act_dim is {self.act_dim}")

@@ -168,6 +168,8 @@ def test_array_bounds_become_tuples_and_one_config_builds_one_step_fn():
     assert opal.make_step_fn(dataclasses.replace(b, batch_size=7)) is not opal.make_step_fn(b)
     with pytest.raises(ConfigError, match="action_high"):
         opal.OPALConfig(obs_dim=3, act_dim=2, action_high=np.ones(3))
+    with pytest.raises(ConfigError, match="action_low must be a float"):
+        opal.OPALConfig(obs_dim=3, act_dim=2, action_low="low")
 
 
 # ------------------------------------------------------------------ through train/loop.py
