@@ -1,9 +1,10 @@
 """Test-session setup: one persistent XLA compilation cache per pytest session.
 
 Several tests compile the same program twice on purpose (a run, then its resume; a CLI call,
-then the same call again). Where the second call reuses the first one's jitted function (the
-memoised jits of train/loop.make_chunk_fn and of experiments/online.py and imitation.py), the
-program is not compiled again at all. Where it builds a new jit of the same code, this cache
+then the same call again). Where the second call reuses the first one's jitted function
+(train/loop memoises its jits on the step/init functions, and the builders in experiments/ and
+agents/opal.py return the same functions for the same setting: docs/DESIGN.md "Compilation"),
+the program is not compiled again at all. Where it builds a new jit of the same code, this cache
 serves it (a disk read) only if the new lowering is byte-identical, which JAX does not promise:
 its private helper functions may be numbered or deduplicated differently. The cache lives in
 pytest's session temp dir, so every session (CI's clean clone included) starts empty and no

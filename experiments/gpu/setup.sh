@@ -1,8 +1,8 @@
 # Sourced by the device-call scripts here (`. experiments/gpu/setup.sh`; needs OUT set): start the
 # call's clock (T0, `since` prints the seconds from it), make $OUT, data/ and runs/gpu/logs,
 # unbuffer Python's output, point JAX's persistent compilation cache at runs/gpu/xla_cache,
-# install the carried wheels (.whl, carry=[".whl"]) into /tmp/site, put them and the repo on PYTHONPATH, and record the card in $OUT/card.txt. Exits the calling
-# script if the install fails.
+# install the carried wheels (.whl, carry=[".whl"]) into /tmp/site, put them and the repo on
+# PYTHONPATH, and record the card in $OUT/card.txt. Exits the calling script if the install fails.
 # The device image has jax, flax, optax, chex, orbax, h5py, tqdm, matplotlib but not these (~38 MB
 # of cp312 wheels; `echo /.whl/ >> .git/info/exclude` first), fetched here once with
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
