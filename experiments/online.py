@@ -198,14 +198,22 @@ def _online_cfg(cfg: OnlineExpConfig):
                             updates_per_step=cfg.updates_per_step, gamma=cfg.gamma)
 
 
-def bc_actor_params(cfg: OnlineExpConfig, sac_cfg, seeds, dataset):
-    """Per-seed (stacked) actor parameters fit by max-likelihood BC on the dataset's actions."""
+@functools.lru_cache(maxsize=8)
+def _bc_warmup_fns(sac_cfg, lr: float, batch_size: int):
+    """(init_fn, step_fn) of SAC+BC's BC warm-up, memoised like `_online_fns`: a second call with
+    the same setting in one process reuses their compilation."""
     from opal_jax.agents import bc
-    from opal_jax.train.loop import TrainConfig, train
 
     actor = sac_cfg.actor()
+    return (lambda key: bc.init_net(key, actor, sac_cfg.obs_dim, lr)), bc.make_net_step_fn(actor, batch_size)
+
+
+def bc_actor_params(cfg: OnlineExpConfig, sac_cfg, seeds, dataset):
+    """Per-seed (stacked) actor parameters fit by max-likelihood BC on the dataset's actions."""
+    from opal_jax.train.loop import TrainConfig, train
+
     x, y = jnp.asarray(dataset.observations), jnp.asarray(np.clip(dataset.actions, -0.999, 0.999))
-    res = train(lambda key: bc.init_net(key, actor, sac_cfg.obs_dim, cfg.lr), bc.make_net_step_fn(actor, cfg.batch_size),
+    res = train(*_bc_warmup_fns(sac_cfg, cfg.lr, cfg.batch_size),
                 (x, y), TrainConfig(cfg.bc_steps, max(1, min(500, cfg.bc_steps)), progress=cfg.progress,
                                     desc="sac_bc: BC"), seeds)
     return res.state.params

@@ -52,6 +52,11 @@ def test_iterations_count_low_level_steps():
     assert online.build(cfg, "sac", None)[:2] == (init_fn, step_fn)
     assert online.build(dataclasses.replace(cfg, lr=1e-3), "sac", None)[1] is not step_fn
     assert online.build(cfg, "sac_bc", None)[1] is not step_fn
+    # SAC+BC's BC warm-up likewise: one pair of functions per (actor, lr, batch size)
+    sac_cfg = online.build(cfg, "sac_bc", None)[3]
+    warm = online._bc_warmup_fns(sac_cfg, cfg.lr, cfg.batch_size)
+    assert online._bc_warmup_fns(sac_cfg, cfg.lr, cfg.batch_size) == warm
+    assert online._bc_warmup_fns(sac_cfg, cfg.lr, cfg.batch_size * 2)[1] is not warm[1]
 
 
 # One tiny setting for the CLI run and the time-limit test: the time-limit test's sac_bc then
