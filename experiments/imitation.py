@@ -527,15 +527,10 @@ _RESUME_IGNORES = ("methods", "progress", "resume")
 def finished_result(cfg: ImitationConfig, method: str) -> str | None:
     """The results file of `method` if it exists and was written with `cfg`'s settings (those in
     `_RESUME_IGNORES` aside), else None."""
+    from experiments.offline import stored_result
+
     path = result_path(cfg.out, dataset_env_name(cfg.env), result_tag(method, cfg.tag_suffix))
-    try:
-        with open(path) as f:
-            stored = json.load(f).get("config", {})
-    except (OSError, ValueError):
-        return None
-    want = json.loads(json.dumps(dataclasses.asdict(cfg), default=_json_default))
-    same = all(stored.get(k) == v for k, v in want.items() if k not in _RESUME_IGNORES)
-    return path if same else None
+    return path if stored_result(path, dataclasses.asdict(cfg), _RESUME_IGNORES) is not None else None
 
 
 def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:

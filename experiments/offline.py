@@ -5,7 +5,8 @@
 Pipeline of one call (every phase trains all seeds in one vmapped jit through train/loop.py,
 checkpointed under --run-dir and resumed from there when the call is repeated; the run dir's
 offline_settings.json makes a call with other training settings under the same --tag fail
-instead of resuming; a larger --num-updates continues the run):
+instead of resuming; a larger --num-updates continues the run; a finished run called again with
+the same settings is skipped, its results file read back):
 
 1. data: `--dataset PATH`, else generated in-process by the D4RL "diverse" recipe
    (`envs/datagen.py`, deterministic given --data-seed), optionally saved with --save-dataset.
@@ -36,7 +37,7 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -160,6 +161,9 @@ class OfflineConfig:
 # --num-updates continues the run)
 _NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "save_dataset", "run_dir", "results_dir",
                  "tag", "time_limit", "eval_reserve", "devices", "progress")
+# settings that change neither the trained state nor its evaluation: a finished run called again
+# under any of them is skipped (`finished_run`)
+_NOT_RESULTS = ("time_limit", "eval_reserve", "devices", "progress")
 
 
 def parse_args(argv: list[str]) -> OfflineConfig:
@@ -210,6 +214,14 @@ def result_tag(cfg: OfflineConfig) -> str:
     if is_hierarchical(cfg.method) and cfg.latent_dim != 8:
         tag += f"_z{cfg.latent_dim}"
     return tag
+
+
+def _run_dir(cfg: OfflineConfig) -> str:
+    """<--run-dir>/<tag>, the root default runs/offline/<env> (cfg resolved)."""
+    from opal_jax.envs.registry import parse_name
+
+    return os.path.join(cfg.run_dir or os.path.join("runs", "offline", parse_name(cfg.env).dataset_name),
+                        result_tag(cfg))
 
 
 def device_name() -> str:
@@ -573,10 +585,17 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     cfg = resolve(cfg)
     spec = parse_name(cfg.env)
     tag = result_tag(cfg)
-    run_dir = os.path.join(cfg.run_dir or os.path.join("runs", "offline", spec.dataset_name), tag)
+    run_dir = _run_dir(cfg)
     check_settings(run_dir, {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING},
                    name="offline_settings.json", hint=f"use another --tag or --run-dir, or delete {run_dir} "
                    "to start it again")
+    finished = finished_run(cfg)
+    if finished:
+        path, payload = finished
+        print(f"[offline] {spec.dataset_name} {tag}: {path} holds this run, finished at {payload['updates_done']} "
+              f"updates; nothing to do (a larger --num-updates trains on, another --eval-episodes or --eval-seed "
+              f"evaluates again)")
+        return payload
     seeds = list(cfg.seeds)
     n = len(seeds)
     t_start = time.time()
@@ -700,6 +719,39 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     return payload
 
 
+def stored_result(path: str, config: dict, ignore: Sequence[str] = (), done: Callable[[dict], bool] | None = None
+                  ) -> dict | None:
+    """The results payload at `path` if its `config` equals `config` (the keys in `ignore` aside,
+    compared as JSON holds them) and `done(payload)` holds, else None (no file, a damaged one,
+    other settings, or a run that has not finished)."""
+    try:
+        with open(path) as f:
+            payload = json.load(f)
+    except (OSError, ValueError):
+        return None
+    stored = payload.get("config", {})
+    want = json.loads(json.dumps(config, default=_json_default))
+    if not all(stored.get(k) == v for k, v in want.items() if k not in ignore):
+        return None
+    return payload if done is None or done(payload) else None
+
+
+def finished_run(cfg: OfflineConfig) -> tuple[str, dict] | None:
+    """(path, payload) of `cfg`'s results file if it records this very run (same run dir, every
+    setting but those in `_NOT_RESULTS`) trained to --num-updates; else None. Such a call has
+    nothing to train or evaluate: `run` returns the stored payload. A larger --num-updates
+    trains on; another --eval-episodes or --eval-seed evaluates the final policy again."""
+    from opal_jax.envs.registry import parse_name
+
+    cfg = resolve(cfg)
+    spec = parse_name(cfg.env)
+    path = os.path.join(cfg.results_dir, spec.dataset_name, f"{result_tag(cfg)}.json")
+    run_dir = _run_dir(cfg)
+    payload = stored_result(path, dataclasses.asdict(cfg), _NOT_RESULTS,
+                            done=lambda r: r.get("run_dir") == run_dir and int(r.get("updates_done", -1)) >= cfg.num_updates)
+    return (path, payload) if payload is not None else None
+
+
 def previous_calls(path: str, run_dir: str, resumed_from: int) -> list[dict]:
     """The `calls` record of the results file at `path` if this call resumed (`resumed_from` > 0)
     the run dir that wrote it, else [] (a fresh run starts the record again)."""
@@ -732,9 +784,11 @@ def main(argv: list[str] | None = None) -> int:
         for m in methods:
             resolve(dataclasses.replace(cfg, method=m))  # fail on a bad name before any work
         first = resolve(dataclasses.replace(cfg, method=methods[0]))
-        t0 = time.time()
-        data = load_or_generate(first)
-        print(f"[offline] data ready in {time.time() - t0:.0f} s; methods: {', '.join(methods)}")
+        data = None  # not loaded when every method has finished (each run says so)
+        if not all(finished_run(dataclasses.replace(cfg, method=m)) for m in methods):
+            t0 = time.time()
+            data = load_or_generate(first)
+            print(f"[offline] data ready in {time.time() - t0:.0f} s; methods: {', '.join(methods)}")
         for m in methods:
             run(dataclasses.replace(cfg, method=m), argv, data=data)
     else:

@@ -114,7 +114,8 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     run_dir: str | None = None
     """Root of checkpoints and logs: each method trains in <run_dir>/<method>_<reward>[_<tag>]
     (default runs/online/<env>). The same command again resumes there from the last checkpoint
-    (a call stopped by --time-limit saves one); a finished run is only evaluated again."""
+    (a call stopped by --time-limit saves one); a finished run called again with the same
+    settings is skipped, its results file read back."""
     checkpoint_every: int = 0
     """Also checkpoint every this many loop steps (0: only when a call ends). A checkpoint holds
     the replay buffer: 4 seeds of the default 1e6 transitions are ~1 GB on antmaze."""
@@ -241,6 +242,9 @@ def _latent_policy(sac_cfg, c, deterministic=True):
 # settings that do not enter the training state: a run dir resumes under any of them
 _NOT_TRAINING = ("methods", "evals", "eval_episodes", "eval_horizon", "eval_sampled", "time_limit", "out",
                  "run_dir", "checkpoint_every", "resume", "progress")
+# settings that change neither the trained state nor its evaluation: a finished run called again
+# under any of them is skipped (`finished_run`)
+_NOT_RESULTS = ("methods", "time_limit", "checkpoint_every", "resume", "progress")
 
 
 def method_run_dir(cfg: OnlineExpConfig, method: str) -> str:
@@ -272,6 +276,22 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
         return run_dir, ckpt.latest_step() is not None
     finally:
         ckpt.close()
+
+
+def finished_run(cfg: OnlineExpConfig, method: str) -> dict | None:
+    """The stored results of `method` if they record this very run (same run dir, every setting
+    but those in `_NOT_RESULTS`) trained for all its iterations; else None, and always None with
+    `--no-resume`. Such a method has nothing to train or evaluate: `run` reads it back."""
+    from experiments.offline import stored_result
+    from opal_jax.envs.registry import parse_name
+
+    if not cfg.resume:
+        return None
+    run_dir = method_run_dir(cfg, method)
+    return stored_result(result_path(cfg.out, parse_name(cfg.env).dataset_name, cfg.result_name(method)),
+                         dataclasses.asdict(cfg), _NOT_RESULTS,
+                         done=lambda r: r.get("run_dir") == run_dir and r.get("method") == method
+                         and int(r.get("iterations_done", -1)) >= int(r.get("iterations", 0)) > 0)
 
 
 def logged_rows(run_dir: str, desc: str, history: list[dict]) -> list[dict]:
@@ -424,10 +444,18 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
             cache["ds"] = load_dataset_for(cfg.env, cfg.dataset, cfg.num_transitions, cfg.data_seed, cfg.progress)
         return cache["ds"]
 
+    written, results = {}, {}
+    for method in list(methods):
+        r = finished_run(cfg, method)
+        if r is not None:
+            name = cfg.result_name(method)
+            print(f"[online] {name}: {result_path(cfg.out, env_id, name)} holds this run, finished at "
+                  f"{r['iterations_done']} iterations; nothing to do (--no-resume trains it again)")
+            written[name], results[method] = result_path(cfg.out, env_id, name), r
+            methods.remove(method)
     prim = None
     if "sac_opal" in methods:
         prim = get_primitives(cfg.primitive_settings(env_id), dataset, cfg.progress)
-    written, results = {}, {}
     for method in methods:
         r = run_method(cfg, method, seeds, prim, dataset)
         r.update(env=env_id, config=dataclasses.asdict(cfg), device=device_name(),

@@ -185,7 +185,7 @@ def test_table_pool_merges_later_seed_files_into_their_method_row(tmp_path, caps
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
+def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsys):
     from opal_jax.cli import main as cli
 
     data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
@@ -204,6 +204,14 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path):
     assert [c["updates_reached"] for c in done["calls"]] == [10, 40]  # both calls on record
     assert done["wall_clock_s_total"] == pytest.approx(sum(c["wall_clock_s"] for c in done["calls"]))
     assert "| bc | cpu" in table.render(res) and "| 40 | 2 |" in table.render(res)
+    # the finished run again, under another time limit: nothing to train or evaluate, the file stays
+    capsys.readouterr()
+    assert cli([*argv, "--time-limit", "600"]) == 0
+    assert "finished at 40 updates; nothing to do" in capsys.readouterr().out
+    assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done
+    assert offline.finished_run(offline.parse_args(argv[1:]))[1] == done
+    assert offline.finished_run(offline.parse_args([*argv[1:], "--eval-episodes", "4"])) is None  # evaluates again
+    assert offline.finished_run(offline.parse_args([*argv[1:], "--num-updates", "50"])) is None  # trains on
     # another training setting under the same tag is refused, not resumed; the results stay
     assert cli([*argv, "--num-updates", "50", "--actor-lr", "0.01"]) == 2
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done

@@ -141,6 +141,14 @@ def test_a_run_cut_by_the_time_limit_resumes_to_the_uninterrupted_result(tmp_pat
     assert b["final_success"] == a["final_success"]
     np.testing.assert_allclose(b["train_curves"]["critic_loss"], a["train_curves"]["critic_loss"], rtol=1e-6)
     assert b["curves"]["loop_step"] == [5, 10, 15] and a["curves"]["loop_step"] == [10, 15]  # the cut's evaluation stays
+    # the finished run again (another time limit): skipped, its results read back untouched
+    assert online.main(cut + ["--time-limit", "600"]) == 0
+    assert result("b") == b
+    same = online.OnlineExpConfig(**{**TINY, "env_steps": 60}, methods="sac_bc", dataset=data, tag="r",
+                                  out=str(tmp_path / "b"), run_dir=str(tmp_path / "rb"))
+    assert online.finished_run(same, "sac_bc") == b
+    assert online.finished_run(dataclasses.replace(same, eval_episodes=3), "sac_bc") is None  # evaluates again
+    assert online.finished_run(dataclasses.replace(same, resume=False), "sac_bc") is None
     with pytest.raises(ConfigError, match="other settings"):  # another training setting in that run dir
         online.main(cut + ["--lr", "1e-3"])
     other = online.OnlineExpConfig(**{**TINY, "env_steps": 60}, methods="sac_bc", dataset=data, tag="r", lr=1e-3,
