@@ -10,6 +10,8 @@ What differs from D4RL, for MJX's sake (docs/notes/ant.md measures and justifies
 - Walls are merged into few boxes and only the torso and the four lower legs ("ankles", the
   feet) touch them; only the ankles and the torso touch the floor. D4RL lets every ant geom
   touch floor and walls; the upper legs never reach either while the ant is upright.
+  `PhysicsConfig(contacts="all")` builds D4RL's set; it does not make the ant flip less
+  (docs/notes/ant.md, "Contacts and flipping").
 - Elliptic friction cones instead of pyramidal ones (see `PhysicsConfig.cone`).
 - No collision margin (D4RL: 0.01), see `PhysicsConfig.margin`.
 - The solver runs 4 Newton iterations with 8 line-search steps (MuJoCo's default is 100 / 50,
@@ -48,10 +50,15 @@ BODY_SIZE = 27  # the observation without xy: what the goal-reaching controller 
 # Collision bits. Bit 1: the floor, bit 2: the walls. A contact needs contype & conaffinity.
 _FOOT = 'contype="3" conaffinity="0"'  # ankles and torso: floor and walls
 _NONE = 'contype="0" conaffinity="0"'  # upper legs: nothing
+CONTACTS = ("feet", "all")  # `PhysicsConfig.contacts`
 
 
-def ant_body_xml() -> str:
-    """D4RL's ant body (names, geoms, joints, ranges), with our contact bits."""
+def ant_body_xml(contacts: str = "feet") -> str:
+    """D4RL's ant body (names, geoms, joints, ranges), with our contact bits: 'feet' lets the
+    torso and the ankles touch floor and walls, 'all' every geom (D4RL's contacts)."""
+    if contacts not in CONTACTS:
+        raise ConfigError(f"contacts must be one of {CONTACTS}, got {contacts!r}")
+    upper = _FOOT if contacts == "all" else _NONE
     legs = [
         # body name, aux dir, ankle axis, ankle range, geom names (aux, leg, ankle)
         ("front_left_leg", (1, 1), "-1 1 0", "30 70", ("aux_1_geom", "left_leg_geom", "left_ankle_geom"), 1),
@@ -65,10 +72,10 @@ def ant_body_xml() -> str:
         b = f"{0.4 * sx:g} {0.4 * sy:g} 0.0"
         parts.append(f"""
       <body name="{name}" pos="0 0 0">
-        <geom name="{g_aux}" type="capsule" size="0.08" fromto="0.0 0.0 0.0 {a}" {_NONE}/>
+        <geom name="{g_aux}" type="capsule" size="0.08" fromto="0.0 0.0 0.0 {a}" {upper}/>
         <body name="aux_{k}" pos="{a}">
           <joint name="hip_{k}" type="hinge" pos="0.0 0.0 0.0" axis="0 0 1" range="-30 30"/>
-          <geom name="{g_leg}" type="capsule" size="0.08" fromto="0.0 0.0 0.0 {a}" {_NONE}/>
+          <geom name="{g_leg}" type="capsule" size="0.08" fromto="0.0 0.0 0.0 {a}" {upper}/>
           <body pos="{a}">
             <joint name="ankle_{k}" type="hinge" pos="0.0 0.0 0.0" axis="{axis}" range="{rng}"/>
             <geom name="{g_ankle}" type="capsule" size="0.08" fromto="0.0 0.0 0.0 {b}" {_FOOT}/>
@@ -115,6 +122,11 @@ class PhysicsConfig:
     wall_piece_cells: int = 2
     """Merged wall rectangles are cut into pieces of at most this many cells per side: long
     boxes have huge bounding spheres, which would defeat the cull."""
+    contacts: str = "feet"
+    """Which ant geoms collide with floor and walls: 'feet' (ours: the torso and the four
+    ankles; the upper legs never reach the floor while the ant is upright) or 'all' (D4RL's:
+    every geom). 'all' in a maze needs a
+    larger `max_geom_pairs` (-1 is safe): the cull's bound above counts ankles only."""
 
 
 def wall_boxes(maze: Maze, piece_cells: int = 2) -> np.ndarray:
@@ -166,7 +178,7 @@ def build_mjcf(maze: Maze | None, physics: PhysicsConfig = PhysicsConfig()) -> s
     <light directional="true" diffuse="1 1 1" specular=".1 .1 .1" pos="0 0 1.3" dir="-0 0 -1.3"/>
     <geom name="floor" pos="0 0 0" size="40 40 40" type="plane" contype="0" conaffinity="1" rgba="0.8 0.9 0.8 1"/>
     {walls}
-    {ant_body_xml()}
+    {ant_body_xml(physics.contacts)}
   </worldbody>
   <actuator>
 {motors}

@@ -60,6 +60,42 @@ def test_only_torso_and_ankles_collide():
     assert walls and all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 2 for i in walls)
 
 
+def _walk(m, steps, tilt_deg=0.0):
+    """CPU MuJoCo: the ant from qpos0 rolled by `tilt_deg` about x, driven by a fixed 1 Hz gait
+    for `steps` env steps -> (qpos per step, ever-touched geom names)."""
+    d = mujoco.MjData(m)
+    h = np.deg2rad(tilt_deg) / 2
+    d.qpos[3:7] = [np.cos(h), np.sin(h), 0, 0]
+    touched, out = set(), []
+    for t in range(steps):
+        d.ctrl[:] = 0.8 * np.sin(2 * np.pi * t * antmaze.FRAME_SKIP * antmaze.TIMESTEP + np.arange(8) * np.pi / 2)
+        for _ in range(antmaze.FRAME_SKIP):
+            mujoco.mj_step(m, d)
+            touched |= {m.geom(int(g)).name for c in d.contact[:d.ncon] for g in (c.geom1, c.geom2)}
+        out.append(d.qpos.copy())
+    return np.array(out), touched
+
+
+def test_d4rl_contacts_let_every_geom_touch_and_change_nothing_while_upright():
+    m_all = antmaze.cpu_model("medium", antmaze.PhysicsConfig(contacts="all"))
+    names = [m_all.geom(i).name for i in range(m_all.ngeom)]
+    ant = [i for i, n in enumerate(names) if n != "floor" and not n.startswith("wall")]
+    assert len(ant) == 13 and all(m_all.geom_contype[i] == 3 and m_all.geom_conaffinity[i] == 0 for i in ant)
+    with pytest.raises(ConfigError, match="contacts"):
+        antmaze.build_mjcf(None, antmaze.PhysicsConfig(contacts="legs"))
+    # upright, the upper legs stay clear of the floor: both contact sets give the same motion
+    feet, _ = _walk(antmaze.cpu_model(None), 50)
+    every, touched = _walk(antmaze.cpu_model(None, antmaze.PhysicsConfig(contacts="all")), 50)
+    np.testing.assert_array_equal(feet, every)
+    assert touched <= {"floor", "torso_geom", "left_ankle_geom", "right_ankle_geom", "third_ankle_geom",
+                       "fourth_ankle_geom"}
+    # rolled 135 degrees (ankles up), an upper leg lands on the floor only where it may touch it
+    _, touched_all = _walk(antmaze.cpu_model(None, antmaze.PhysicsConfig(contacts="all")), 20, tilt_deg=135)
+    _, touched_feet = _walk(antmaze.cpu_model(None), 20, tilt_deg=135)
+    upper = {n for n in names if n.startswith("aux") or n.endswith("leg_geom")}
+    assert touched_all & upper and not touched_feet & upper
+
+
 def test_ant_matches_d4rl():
     m = antmaze.cpu_model("umaze")
     assert (m.nq, m.nv, m.nu) == (15, 14, 8)
