@@ -77,7 +77,27 @@ def make_run(contacts: str, episodes: int, steps: int, hold_len: int):
         jax.random.split(key, episodes), noise, hold))
 
 
+def parse_settings(text: str) -> list[tuple[float, float]]:
+    """'noise,hold;noise,hold;...' -> [(noise, hold), ...]; noise >= 0, hold a probability."""
+    from opal_jax.errors import ConfigError
+
+    out = []
+    for item in filter(None, text.split(";")):
+        try:
+            noise, hold = (float(v) for v in item.split(","))
+        except ValueError:
+            raise ConfigError(f"--settings: {item!r} is not 'noise,hold' (two numbers)") from None
+        if not (noise >= 0 and 0 <= hold <= 1):
+            raise ConfigError(f"--settings: {item!r} needs noise >= 0 and 0 <= hold <= 1")
+        out.append((noise, hold))
+    if not out:
+        raise ConfigError("--settings: no 'noise,hold' pair given")
+    return out
+
+
 def summarize(out: dict) -> dict:
+    """Per-episode arrays (first_flip: the step of the first flip, -1 if none; end_flipped;
+    reached) -> the fractions and means written per row."""
     first = np.asarray(out["first_flip"])
     ever = first >= 0
     return {"ever_flipped": float(ever.mean()), "end_flipped": float(np.asarray(out["end_flipped"]).mean()),
@@ -96,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="'noise,hold;noise,hold;...'")
     p.add_argument("--out", default="results/ant-arena/flip_contacts.json")
     args = p.parse_args(argv)
-    settings = [tuple(float(v) for v in s.split(",")) for s in args.settings.split(";") if s]
+    settings = parse_settings(args.settings)
     key = jax.random.PRNGKey(args.seed)
     rows, t0 = [], time.time()
     for contacts in args.contacts.split(","):

@@ -125,8 +125,8 @@ class PhysicsConfig:
     contacts: str = "feet"
     """Which ant geoms collide with floor and walls: 'feet' (ours: the torso and the four
     ankles; the upper legs never reach the floor while the ant is upright) or 'all' (D4RL's:
-    every geom). 'all' in a maze needs a
-    larger `max_geom_pairs` (-1 is safe): the cull's bound above counts ankles only."""
+    every geom). 'all' in a maze needs `max_geom_pairs=-1` (`build_mjcf` raises otherwise):
+    the cull's bound above counts ankles only."""
 
 
 def wall_boxes(maze: Maze, piece_cells: int = 2) -> np.ndarray:
@@ -151,6 +151,10 @@ def build_mjcf(maze: Maze | None, physics: PhysicsConfig = PhysicsConfig()) -> s
         raise ConfigError(f"integrator must be 'Euler' or 'RK4', got {physics.integrator!r}")
     if physics.cone not in ("elliptic", "pyramidal"):
         raise ConfigError(f"cone must be 'elliptic' or 'pyramidal', got {physics.cone!r}")
+    if maze is not None and physics.contacts == "all" and physics.max_geom_pairs >= 0:
+        raise ConfigError(
+            f"contacts='all' in a maze needs max_geom_pairs=-1, got {physics.max_geom_pairs}: the cull's "
+            "bound counts ankle-wall pairs only, and the upper legs would add pairs it could drop")
     numerics = []
     # MJX reads custom numerics by position: these two must come first.
     if physics.max_contact_points >= 0:

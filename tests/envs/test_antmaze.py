@@ -77,7 +77,9 @@ def _walk(m, steps, tilt_deg=0.0):
 
 
 def test_d4rl_contacts_let_every_geom_touch_and_change_nothing_while_upright():
-    m_all = antmaze.cpu_model("medium", antmaze.PhysicsConfig(contacts="all"))
+    with pytest.raises(ConfigError, match="max_geom_pairs=-1"):  # the cull would drop upper-leg pairs
+        antmaze.cpu_model("medium", antmaze.PhysicsConfig(contacts="all"))
+    m_all = antmaze.cpu_model("medium", antmaze.PhysicsConfig(contacts="all", max_geom_pairs=-1))
     names = [m_all.geom(i).name for i in range(m_all.ngeom)]
     ant = [i for i, n in enumerate(names) if n != "floor" and not n.startswith("wall")]
     assert len(ant) == 13 and all(m_all.geom_contype[i] == 3 and m_all.geom_conaffinity[i] == 0 for i in ant)
