@@ -327,7 +327,9 @@ class OnlineState:
     """Decayed count of finished episodes: the metrics 'return' and 'success' are the two sums
     over it, an average over the recent episodes that weighs each episode once. (An average
     over steps would weigh a step with one quick success like a step with a thousand
-    synchronised time-outs, and report near 100 % for a policy that rarely succeeds.)"""
+    synchronised time-outs, and report near 100 % for a policy that rarely succeeds.) Until the
+    first time-outs, one horizon in, only episodes that ended early count, so the early values
+    lean toward quick successes (or quick failures): read learning from the evaluations."""
     episodes: jax.Array
 
 
