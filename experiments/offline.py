@@ -738,15 +738,20 @@ def stored_result(path: str, config: dict, ignore: Sequence[str] = (), done: Cal
 
 def finished_run(cfg: OfflineConfig) -> tuple[str, dict] | None:
     """(path, payload) of `cfg`'s results file if it records this very run (same run dir, every
-    setting but those in `_NOT_RESULTS`) trained to --num-updates; else None. Such a call has
-    nothing to train or evaluate: `run` returns the stored payload. A larger --num-updates
-    trains on; another --eval-episodes or --eval-seed evaluates the final policy again."""
+    setting but those in `_NOT_RESULTS`) trained to --num-updates, and the run dir still holds
+    its checkpoint; else None. Such a call has nothing to train or evaluate: `run` returns the
+    stored payload. A larger --num-updates trains on; another --eval-episodes or --eval-seed
+    evaluates the final policy again. A results file with no run behind it (a fresh clone's
+    tracked results, a deleted run dir) is not a finished run: the call trains from scratch."""
     from opal_jax.envs.registry import parse_name
+    from opal_jax.train.loop import saved_steps
 
     cfg = resolve(cfg)
     spec = parse_name(cfg.env)
     path = os.path.join(cfg.results_dir, spec.dataset_name, f"{result_tag(cfg)}.json")
     run_dir = _run_dir(cfg)
+    if not saved_steps(os.path.join(run_dir, "offline")):  # the RL stage's checkpoints (train's run dir)
+        return None
     payload = stored_result(path, dataclasses.asdict(cfg), _NOT_RESULTS,
                             done=lambda r: r.get("run_dir") == run_dir and int(r.get("updates_done", -1)) >= cfg.num_updates)
     return (path, payload) if payload is not None else None

@@ -280,14 +280,18 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
 
 def finished_run(cfg: OnlineExpConfig, method: str) -> dict | None:
     """The stored results of `method` if they record this very run (same run dir, every setting
-    but those in `_NOT_RESULTS`) trained for all its iterations; else None, and always None with
-    `--no-resume`. Such a method has nothing to train or evaluate: `run` reads it back."""
+    but those in `_NOT_RESULTS`) trained for all its iterations, and the run dir still holds its
+    checkpoint; else None, and always None with `--no-resume`. Such a method has nothing to train
+    or evaluate: `run` reads it back. Results with no run behind them train from scratch."""
     from experiments.offline import stored_result
     from opal_jax.envs.registry import parse_name
+    from opal_jax.train.loop import saved_steps
 
     if not cfg.resume:
         return None
     run_dir = method_run_dir(cfg, method)
+    if not saved_steps(run_dir):
+        return None
     return stored_result(result_path(cfg.out, parse_name(cfg.env).dataset_name, cfg.result_name(method)),
                          dataclasses.asdict(cfg), _NOT_RESULTS,
                          done=lambda r: r.get("run_dir") == run_dir and r.get("method") == method

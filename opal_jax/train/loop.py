@@ -221,6 +221,17 @@ class Checkpointer:
         self.manager.close()
 
 
+def saved_steps(run_dir: str) -> list[int]:
+    """The steps of the complete checkpoints under `run_dir/checkpoints` (sorted; [] for none or
+    no such dir), read from the directory names without starting Orbax: a save in progress or
+    killed mid-way is a temporary directory and does not count."""
+    try:
+        names = os.listdir(os.path.join(run_dir, "checkpoints"))
+    except OSError:
+        return []
+    return sorted(int(n) for n in names if n.isdigit())
+
+
 def _run_meta_path(run_dir: str) -> str:
     return os.path.join(run_dir, "run.json")
 

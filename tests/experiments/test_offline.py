@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -215,6 +216,9 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsy
     # another training setting under the same tag is refused, not resumed; the results stay
     assert cli([*argv, "--num-updates", "50", "--actor-lr", "0.01"]) == 2
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done
+    # the results file with no run behind it (a fresh clone's tracked results): trains from scratch
+    shutil.rmtree(tmp_path / "runs")
+    assert offline.finished_run(offline.parse_args(argv[1:])) is None
 
 
 def test_relabel_all_samples_each_seeds_z_from_its_own_seed(tmp_path):

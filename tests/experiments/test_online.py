@@ -149,6 +149,9 @@ def test_a_run_cut_by_the_time_limit_resumes_to_the_uninterrupted_result(tmp_pat
     assert online.finished_run(same, "sac_bc") == b
     assert online.finished_run(dataclasses.replace(same, eval_episodes=3), "sac_bc") is None  # evaluates again
     assert online.finished_run(dataclasses.replace(same, resume=False), "sac_bc") is None
+    (tmp_path / "rb" / "sac_bc_dense_r" / "checkpoints").rename(tmp_path / "ckpts_aside")
+    assert online.finished_run(same, "sac_bc") is None  # rb without its checkpoint: trains from scratch
+    (tmp_path / "ckpts_aside").rename(tmp_path / "rb" / "sac_bc_dense_r" / "checkpoints")
     with pytest.raises(ConfigError, match="other settings"):  # another training setting in that run dir
         online.main(cut + ["--lr", "1e-3"])
     other = online.OnlineExpConfig(**{**TINY, "env_steps": 60}, methods="sac_bc", dataset=data, tag="r", lr=1e-3,

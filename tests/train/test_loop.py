@@ -12,7 +12,7 @@ import pytest
 
 from opal_jax.errors import CheckpointError, ConfigError
 from opal_jax.train.logging import read_csv
-from opal_jax.train.loop import TrainConfig, check_settings, make_chunk_fn, train, unstack
+from opal_jax.train.loop import TrainConfig, check_settings, make_chunk_fn, saved_steps, train, unstack
 from tests.train import toy_learner as toy
 
 CFG = TrainConfig(num_steps=200, log_every=50, progress=False)
@@ -109,6 +109,9 @@ def test_resume_equals_uninterrupted(tmp_path):
     second = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1], run_dir=run_dir)
     assert second.resumed_from == 100
     np.testing.assert_array_equal(np.asarray(second.state.w), np.asarray(full.state.w))
+    assert saved_steps(run_dir)[-1] == 200 and saved_steps(str(tmp_path / "none")) == []
+    os.makedirs(os.path.join(run_dir, "checkpoints", "250.orbax-checkpoint-tmp-1"))  # a save cut mid-way
+    assert saved_steps(run_dir)[-1] == 200
     rows = read_csv(os.path.join(run_dir, "train.csv"))
     assert [r["step"] for r in rows if r["run"] == 0] == [50, 100, 150, 200]
     with pytest.raises(CheckpointError):
