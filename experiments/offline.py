@@ -216,6 +216,11 @@ def result_tag(cfg: OfflineConfig) -> str:
     return tag
 
 
+RL_STAGE_DIR = "offline"
+"""The subdir of a method's run dir that the RL stage's `train` checkpoints into (beside
+'pretrain' and 'finetune')."""
+
+
 def _run_dir(cfg: OfflineConfig) -> str:
     """<--run-dir>/<tag>, the root default runs/offline/<env> (cfg resolved)."""
     from opal_jax.envs.registry import parse_name
@@ -665,7 +670,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      eval_reserve_s=float(cfg.eval_reserve))
     t0 = time.time()
     res = train(init_fn, step_fn, data, tc, seeds, hparams=data_rows(n, S),
-                run_dir=os.path.join(run_dir, "offline"), eval_fn=eval_fn, mesh=_mesh(cfg, n))
+                run_dir=os.path.join(run_dir, RL_STAGE_DIR), eval_fn=eval_fn, mesh=_mesh(cfg, n))
     timings["offline_rl_s"] = time.time() - t0
     timings["eval_s_each"] = eval_seconds
     timings["updates_per_s_per_seed"] = res.steps_per_second
@@ -750,7 +755,7 @@ def finished_run(cfg: OfflineConfig) -> tuple[str, dict] | None:
     spec = parse_name(cfg.env)
     path = os.path.join(cfg.results_dir, spec.dataset_name, f"{result_tag(cfg)}.json")
     run_dir = _run_dir(cfg)
-    if not saved_steps(os.path.join(run_dir, "offline")):  # the RL stage's checkpoints (train's run dir)
+    if not saved_steps(os.path.join(run_dir, RL_STAGE_DIR)):
         return None
     payload = stored_result(path, dataclasses.asdict(cfg), _NOT_RESULTS,
                             done=lambda r: r.get("run_dir") == run_dir and int(r.get("updates_done", -1)) >= cfg.num_updates)

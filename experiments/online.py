@@ -258,7 +258,7 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
     """(the method's run dir, whether it holds a checkpoint to resume from). The dir records the
     training settings it was started with (`online_settings.json`); another command under the
     same name is refused rather than resumed (`--no-resume` deletes the dir first)."""
-    from opal_jax.train.loop import Checkpointer, check_settings
+    from opal_jax.train.loop import check_settings, saved_steps
 
     run_dir = method_run_dir(cfg, method)
     if not cfg.resume and os.path.isdir(run_dir):
@@ -267,15 +267,7 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
     settings.update(method=method, seeds=list(seeds))
     check_settings(run_dir, settings, name="online_settings.json",
                    hint="use another --tag or --run-dir, or --no-resume to start it again")
-
-    ckpts = os.path.join(run_dir, "checkpoints")  # the directory train() resumes from
-    if not os.path.isdir(ckpts):
-        return run_dir, False
-    ckpt = Checkpointer(ckpts)
-    try:
-        return run_dir, ckpt.latest_step() is not None
-    finally:
-        ckpt.close()
+    return run_dir, bool(saved_steps(run_dir))  # run_dir/checkpoints: what train() resumes from
 
 
 def finished_run(cfg: OnlineExpConfig, method: str) -> dict | None:
