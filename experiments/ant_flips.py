@@ -116,10 +116,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="'noise,hold;noise,hold;...'")
     p.add_argument("--out", default="results/ant-arena/flip_contacts.json")
     args = p.parse_args(argv)
+    from opal_jax.envs.antmaze import CONTACTS
+    from opal_jax.errors import ConfigError
+
     settings = parse_settings(args.settings)
+    contact_sets = args.contacts.split(",")
+    if not set(contact_sets) <= set(CONTACTS):  # checked before the first (long) run, not after it
+        raise ConfigError(f"--contacts: each of {CONTACTS}, got {args.contacts!r}")
+    if min(args.episodes, args.steps, args.hold) < 1:
+        raise ConfigError("--episodes, --steps and --hold must be >= 1")
     key = jax.random.PRNGKey(args.seed)
     rows, t0 = [], time.time()
-    for contacts in args.contacts.split(","):
+    for contacts in contact_sets:
         run = make_run(contacts, args.episodes, args.steps, args.hold)
         for noise, hold in settings:
             t = time.time()
@@ -140,4 +148,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from opal_jax.errors import OpalError
+
+    try:
+        sys.exit(main())
+    except OpalError as e:  # bad input: one line, not a traceback (as opal_jax.cli does)
+        print(f"ant_flips: {type(e).__name__}: {e}", file=sys.stderr)
+        sys.exit(2)

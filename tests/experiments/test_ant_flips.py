@@ -4,7 +4,7 @@ docs/notes/ant.md reports; compiling the ant on CPU is too slow for the suite)."
 import numpy as np
 import pytest
 
-from experiments.ant_flips import SETTINGS, parse_settings, summarize
+from experiments.ant_flips import SETTINGS, main, parse_settings, summarize
 from opal_jax.errors import ConfigError
 
 
@@ -23,3 +23,12 @@ def test_summary_of_known_episodes():
                               "targets_reached_per_episode": 2.0}
     none = summarize({"first_flip": np.array([-1, -1]), "end_flipped": np.zeros(2, bool), "reached": np.ones(2)})
     assert none["ever_flipped"] == 0.0 and none["mean_first_flip_step"] is None
+
+
+def test_bad_contacts_and_sizes_are_refused_before_any_run(tmp_path):
+    out = str(tmp_path / "f.json")
+    with pytest.raises(ConfigError, match="--contacts"):  # the second set misspelt: nothing runs first
+        main(["--contacts", "feet,alll", "--out", out])
+    with pytest.raises(ConfigError, match=">= 1"):
+        main(["--episodes", "0", "--out", out])
+    assert not (tmp_path / "f.json").exists()
