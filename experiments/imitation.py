@@ -489,8 +489,13 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """Progress bars."""
     resume: bool = True
     """Skip a method whose results file is already there, written with these same settings (its
-    `config`, `methods`, `progress` and `resume` aside): a run cut off after a method picks up at
-    the next one. `--no-resume` runs every method again."""
+    `config`, `methods`, `progress`, `resume` and `run_dir` aside) by a run whose record is in
+    `run_dir`: a run cut off after a method picks up at the next one. `--no-resume` runs every
+    method again."""
+    run_dir: str = "runs/imitation"
+    """Each finished method leaves a record here (<run_dir>/<env>/<results tag>.json: the results
+    file and its date). A results file without one (a fresh clone's tracked files, runs/ deleted)
+    is not a finished run: the method runs again."""
 
     def __post_init__(self):
         if not re.fullmatch(r"[A-Za-z0-9_.-]*", self.tag_suffix):
@@ -521,16 +526,44 @@ def _sampled_note(evals: dict) -> str:
     return f", sampled {evals['final_success_sampled']}" if "final_success_sampled" in evals else ""
 
 
-_RESUME_IGNORES = ("methods", "progress", "resume")
+_RESUME_IGNORES = ("methods", "progress", "resume", "run_dir")
+
+
+def _record_path(cfg: ImitationConfig, tag: str) -> str:
+    return os.path.join(cfg.run_dir, dataset_env_name(cfg.env), f"{tag}.json")
 
 
 def finished_result(cfg: ImitationConfig, method: str) -> str | None:
-    """The results file of `method` if it exists and was written with `cfg`'s settings (those in
-    `_RESUME_IGNORES` aside), else None."""
+    """The results file of `method` if it exists, was written with `cfg`'s settings (those in
+    `_RESUME_IGNORES` aside) and `cfg.run_dir` records that very file (its path and date), else
+    None. Imitation keeps no checkpoints; the record is what tells a finished run from a results
+    file that came some other way (a fresh clone's tracked files)."""
     from experiments.offline import stored_result
 
-    path = result_path(cfg.out, dataset_env_name(cfg.env), result_tag(method, cfg.tag_suffix))
-    return path if stored_result(path, dataclasses.asdict(cfg), _RESUME_IGNORES) is not None else None
+    tag = result_tag(method, cfg.tag_suffix)
+    path = result_path(cfg.out, dataset_env_name(cfg.env), tag)
+    payload = stored_result(path, dataclasses.asdict(cfg), _RESUME_IGNORES)
+    if payload is None:
+        return None
+    try:
+        with open(_record_path(cfg, tag)) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return None
+    same = record.get("results") == os.path.abspath(path) and record.get("date") == payload.get("date")
+    return path if same else None
+
+
+def _write_finished(cfg: ImitationConfig, env_id: str, tag: str, payload: dict) -> str:
+    """write_results, then the run dir's record of that file (what finished_result asks for)."""
+    path = write_results(cfg.out, env_id, tag, payload)
+    with open(path) as f:
+        date = json.load(f)["date"]
+    record = _record_path(cfg, tag)
+    os.makedirs(os.path.dirname(record), exist_ok=True)
+    with open(record, "w") as f:
+        json.dump({"results": os.path.abspath(path), "date": date}, f, indent=1)
+    return path
 
 
 def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
@@ -648,7 +681,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         evals = evaluate_all(tag, policy_of, HierarchicalParams(res.state.task.params, res.state.decoder),
                              init_carry=policy_of(False).init(prim.latent_dim))
         rates = evals["final_success"]
-        written["bc_opal"] = write_results(cfg.out, env_id, tag, {
+        written["bc_opal"] = _write_finished(cfg, env_id, tag, {
             **common, "method": "bc_opal", **evals, "num_windows": int(z.shape[0]),
             "task_pretrain_windows": pretrained_on,
             "c": c, "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]},
@@ -675,7 +708,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         tag = result_tag(method, cfg.tag_suffix)
         evals = evaluate_all(tag, functools.partial(_bc_policy, net), res.state.params)
         rates = evals["final_success"]
-        written[method] = write_results(cfg.out, env_id, tag, {
+        written[method] = _write_finished(cfg, env_id, tag, {
             **common, "method": method, **evals,
             "curves": {"step": [cfg.bc_steps], "success": [[r] for r in rates]}, "wall_clock_s": time.time() - t0})
         print(f"[imitation] {method} success per seed {rates}" + _sampled_note(evals))

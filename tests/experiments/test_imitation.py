@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -110,11 +111,22 @@ def test_tag_suffix_names_the_results():
 
 
 def test_resume_skips_only_methods_finished_with_the_same_settings(tmp_path, capsys):
-    cfg = imitation.ImitationConfig(env="pointmaze-umaze", methods="bc,bc_opal", out=str(tmp_path), progress=False)
+    cfg = imitation.ImitationConfig(env="pointmaze-umaze", methods="bc,bc_opal", out=str(tmp_path), progress=False,
+                                    run_dir=str(tmp_path / "runs"))
     assert imitation.finished_result(cfg, "bc") is None  # nothing written yet
     payload = {"final_success": [0.5], "config": dataclasses.asdict(cfg)}
+    # a results file alone (a fresh clone's tracked file) is not a finished run
     path = imitation.write_results(str(tmp_path), "pointmaze-umaze-diverse", "il_bc", payload)
+    assert imitation.finished_result(cfg, "bc") is None
+    assert imitation._write_finished(cfg, "pointmaze-umaze-diverse", "il_bc", payload) == path
+    record = tmp_path / "runs" / "pointmaze-umaze-diverse" / "il_bc.json"
+    assert json.loads(record.read_text())["results"] == os.path.abspath(path)
     assert imitation.finished_result(cfg, "bc") == path
+    assert imitation.finished_result(dataclasses.replace(cfg, run_dir=str(tmp_path / "elsewhere")), "bc") is None
+    kept = record.read_text()
+    record.write_text(json.dumps({**json.loads(kept), "date": "2000-01-01 00:00:00 UTC"}))
+    assert imitation.finished_result(cfg, "bc") is None  # the record is of another write of that file
+    record.write_text(kept)
     assert imitation.finished_result(cfg, "bc_opal") is None
     # methods, progress and resume do not matter; any other setting does
     assert imitation.finished_result(dataclasses.replace(cfg, methods="bc", progress=True), "bc") == path
@@ -169,8 +181,10 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32",
             "--obs-noise", "0.1", "--demo-extend", "3", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
-            "--tag-suffix", "_tiny", "--no-progress"]
+            "--tag-suffix", "_tiny", "--no-progress", "--run-dir", str(tmp_path / "runs")]
     assert imitation.main(argv) == 0
+    for m in ("bc_opal", "bc_pretrained"):  # each finished method's record in the run dir
+        assert (tmp_path / "runs" / "pointmaze-umaze-diverse" / f"il_{m}_tiny.json").exists()
     files = {m: out / "pointmaze-umaze-diverse" / f"il_{m}_tiny.json" for m in ("bc_opal", "bc_pretrained")}
     written = {m: f.read_text() for m, f in files.items()}
     assert imitation.main(argv) == 0  # the same command again: both methods are done, nothing reruns
