@@ -196,8 +196,14 @@ REAL_TOL = dict(rtol=2e-4, atol=2e-5)  # Adam divides by sqrt(v): reduction-orde
 
 
 def assert_trees_close(a, b, **tol):
+    """Leaf by leaf within `tol`, and finite: assert_allclose counts NaN == NaN, and this file
+    runs at --xla_backend_optimization_level=0, where XLA:CPU has given NaN that the default
+    level and op-by-op execution do not (docs/notes/sharding.md)."""
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            assert np.all(np.isfinite(x)) and np.all(np.isfinite(y))
+        np.testing.assert_allclose(x, y, **tol)
 
 
 def same_program(step_a, step_b, init_fn, data):
