@@ -153,18 +153,22 @@ def result_path(out_dir: str, env: str, tag: str) -> str:
     return os.path.join(out_dir, env, f"{tag}.json")
 
 
-def write_results(out_dir: str, env: str, method: str, payload: dict) -> str:
+def _utc_now() -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+
+
+def write_results(out_dir: str, env: str, method: str, payload: dict, date: str | None = None) -> str:
     """results/<env>/<method>.json, the layout experiments/offline.py writes and
     experiments/table.py reads: env, tag (= the file name), method, seeds, `final_success` (one
     success rate per seed, in [0, 1]) with its mean/std, `curves` ({'step': x values,
     'success': per-seed lists}), eval_episodes, config, command, wall_clock_s and device; the
-    rest is experiment-specific."""
+    rest is experiment-specific. `date` (default: now, UTC) is the file's `date` field."""
     path = result_path(out_dir, env, method)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     success = np.asarray(payload["final_success"], float)
     payload = {"env": env, "tag": method, **payload, "final_success_mean": float(success.mean()),
                "final_success_std": float(success.std()),
-               "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+               "date": date or _utc_now()}
     with open(path, "w") as f:
         json.dump(payload, f, indent=1, default=_json_default)
     return path
@@ -556,9 +560,8 @@ def finished_result(cfg: ImitationConfig, method: str) -> str | None:
 
 def _write_finished(cfg: ImitationConfig, env_id: str, tag: str, payload: dict) -> str:
     """write_results, then the run dir's record of that file (what finished_result asks for)."""
-    path = write_results(cfg.out, env_id, tag, payload)
-    with open(path) as f:
-        date = json.load(f)["date"]
+    date = _utc_now()
+    path = write_results(cfg.out, env_id, tag, payload, date)
     record = _record_path(cfg, tag)
     os.makedirs(os.path.dirname(record), exist_ok=True)
     with open(record, "w") as f:
