@@ -8,19 +8,18 @@
 # $OUT/ref_cql_seeds<S>.json; each run prints its JSON line too.
 set -u
 OUT=${OUT:-runs/gpu/out}
+if [ -n "${REF:-}" ] && [ ! -d "$REF/opal_jax" ]; then echo "cql_rate.sh: REF=$REF has no opal_jax/"; exit 2; fi
 . experiments/gpu/setup.sh
+OUT=$(cd "$OUT" && pwd)  # absolute: the reference runs from its own directory
 ARGS="--learner cql --steps ${STEPS:-4000} --log-every ${LOG_EVERY:-1000}"
-for S in ${SEEDS:-1 8}; do
-  python3 -m opal_jax.train.sharding $ARGS --seeds "$S" --out "$OUT/cql_seeds$S.json" \
-    || echo "cql_rate.sh: seeds $S failed"
-  echo "[$(since) s] seeds $S"
-done
-if [ -n "${REF:-}" ]; then
-  [ -d "$REF/opal_jax" ] || { echo "cql_rate.sh: REF=$REF has no opal_jax/"; exit 2; }
+# rates DIR PREFIX: every SEEDS row of the package in DIR, written to $OUT/<PREFIX>cql_seeds<S>.json
+rates() {
   for S in ${SEEDS:-1 8}; do
-    (cd "$REF" && PYTHONPATH=/tmp/site:$PWD python3 -m opal_jax.train.sharding $ARGS --seeds "$S" \
-      --out "$OUT/ref_cql_seeds$S.json") || echo "cql_rate.sh: reference, seeds $S failed"
-    echo "[$(since) s] reference, seeds $S"
+    (cd "$1" && PYTHONPATH=/tmp/site:$PWD python3 -m opal_jax.train.sharding $ARGS --seeds "$S" \
+      --out "$OUT/${2}cql_seeds$S.json") || echo "cql_rate.sh: ${2}seeds $S failed"
+    echo "[$(since) s] ${2}seeds $S"
   done
-fi
+}
+rates . ""
+[ -n "${REF:-}" ] && rates "$REF" ref_
 echo "call took $(since) s"
