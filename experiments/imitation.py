@@ -40,6 +40,7 @@ from flax import struct
 from opal_jax.agents import bc
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.errors import ConfigError
+from opal_jax.train.logging import utc_now
 
 # --------------------------------------------------------------------------- shared helpers
 
@@ -153,10 +154,6 @@ def result_path(out_dir: str, env: str, tag: str) -> str:
     return os.path.join(out_dir, env, f"{tag}.json")
 
 
-def _utc_now() -> str:
-    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
-
-
 def write_results(out_dir: str, env: str, method: str, payload: dict, date: str | None = None) -> str:
     """results/<env>/<method>.json, the layout experiments/offline.py writes and
     experiments/table.py reads: env, tag (= the file name), method, seeds, `final_success` (one
@@ -168,7 +165,7 @@ def write_results(out_dir: str, env: str, method: str, payload: dict, date: str 
     success = np.asarray(payload["final_success"], float)
     payload = {"env": env, "tag": method, **payload, "final_success_mean": float(success.mean()),
                "final_success_std": float(success.std()),
-               "date": date or _utc_now()}
+               "date": date or utc_now()}
     with open(path, "w") as f:
         json.dump(payload, f, indent=1, default=_json_default)
     return path
@@ -560,7 +557,7 @@ def finished_result(cfg: ImitationConfig, method: str) -> str | None:
 
 def _write_finished(cfg: ImitationConfig, env_id: str, tag: str, payload: dict) -> str:
     """write_results, then the run dir's record of that file (what finished_result asks for)."""
-    date = _utc_now()
+    date = utc_now()
     path = write_results(cfg.out, env_id, tag, payload, date)
     record = _record_path(cfg, tag)
     os.makedirs(os.path.dirname(record), exist_ok=True)

@@ -49,6 +49,7 @@ from experiments.configs.offline import METHODS, preset
 from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.errors import ConfigError
+from opal_jax.train.logging import utc_now
 from opal_jax.train.sharding import shard_batch
 
 
@@ -706,7 +707,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
         "wall_clock_s": wall, "timings": timings, "device": device_name(),
         "data": data_meta, "eval_episodes": int(cfg.eval_episodes), "plots": [curve_png, heat_png],
-        "run_dir": run_dir, "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "run_dir": run_dir, "date": utc_now(),
         **extra,
     }
     path = os.path.join(results_dir, f"{tag}.json")

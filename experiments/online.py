@@ -48,6 +48,7 @@ from experiments.imitation import (
     write_results,
 )
 from opal_jax.errors import ConfigError
+from opal_jax.train.logging import utc_now
 
 METHODS = ("sac_opal", "sac", "sac_bc")
 
@@ -461,7 +462,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
         r["calls"] = previous_calls(result_path(cfg.out, env_id, name), r["run_dir"], r["resumed_from"]) + [{
             "resumed_from": r["resumed_from"], "iterations_reached": r["iterations_done"],
             "wall_clock_s": r["wall_clock_s"], "time_limit_s": float(cfg.time_limit), "device": r["device"],
-            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}]
+            "date": utc_now()}]
         r["wall_clock_s_total"] = float(sum(c["wall_clock_s"] for c in r["calls"]))
         written[name] = write_results(cfg.out, env_id, name, r)
         sampled = f" (sampled policy: {r['final_success_sampled']})" if cfg.eval_sampled else ""

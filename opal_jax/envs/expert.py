@@ -39,6 +39,7 @@ from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs import antmaze
 from opal_jax.envs.core import EnvState, MjxEnv, wrap_for_training
 from opal_jax.errors import ConfigError
+from opal_jax.train.logging import utc_now
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 WEIGHTS = os.path.join(ASSETS, "ant_controller.msgpack")
@@ -294,7 +295,7 @@ def evaluate_controller(cfg: ExpertConfig, argv: list[str] | None = None) -> lis
         summary, _ = evaluate_on_maze(maze, controller, params, cfg)
         row = {"command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
                "device": _device(), "weights": cfg.weights, **summary, "seed": cfg.seed,
-               "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+               "date": utc_now()}
         with open(os.path.join(cfg.out, f"controller_eval_{maze}.json"), "w") as f:
             json.dump(row, f, indent=1)
         print(json.dumps(row), flush=True)

@@ -6,6 +6,12 @@ from __future__ import annotations
 
 import csv
 import os
+import time
+
+
+def utc_now() -> str:
+    """The `date` stamped into results and summary files: UTC, to the second."""
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
 
 
 class MetricsLogger:
