@@ -55,22 +55,22 @@ def make_run(contacts: str, episodes: int, steps: int, hold_len: int):
             random_on = jax.random.bernoulli(k_on, hold)
             random_a = jax.random.uniform(k_a, (antmaze.ACTION_SIZE,), minval=-1.0, maxval=1.0)
 
-            def step(carry, k):
-                state, first_flip, reached, t = carry
-                obs = antmaze.observation(state.data.qpos, state.data.qvel)
+            def step(carry, k):  # obs: the ant's observation of `state`, built once per step
+                state, obs, first_flip, reached, t = carry
                 a = jnp.where(random_on, random_a, controller(params, obs, state.info["target"], None))
                 a = jnp.clip(a + noise * jax.random.normal(k, a.shape), -1.0, 1.0)
                 state = env.step(state, a)
-                flipped = antmaze.upside_down(antmaze.observation(state.data.qpos, state.data.qvel))
-                first_flip = jnp.where(flipped & (first_flip < 0), t, first_flip)
-                return (state, first_flip, reached + state.metrics["reached"], t + 1), None
+                obs = antmaze.observation(state.data.qpos, state.data.qvel)
+                first_flip = jnp.where(antmaze.upside_down(obs) & (first_flip < 0), t, first_flip)
+                return (state, obs, first_flip, reached + state.metrics["reached"], t + 1), None
 
             carry, _ = jax.lax.scan(step, carry, jax.random.split(k_steps, hold_len))
             return carry, None
 
-        init = (state, jnp.int32(-1), jnp.float32(0.0), jnp.int32(0))
-        (state, first_flip, reached, _), _ = jax.lax.scan(segment, init, jax.random.split(k_run, n_seg))
-        end_flipped = antmaze.upside_down(antmaze.observation(state.data.qpos, state.data.qvel))
+        obs = antmaze.observation(state.data.qpos, state.data.qvel)
+        init = (state, obs, jnp.int32(-1), jnp.float32(0.0), jnp.int32(0))
+        (state, obs, first_flip, reached, _), _ = jax.lax.scan(segment, init, jax.random.split(k_run, n_seg))
+        end_flipped = antmaze.upside_down(obs)
         return {"first_flip": first_flip, "end_flipped": end_flipped, "reached": reached}
 
     return jax.jit(lambda key, noise, hold: jax.vmap(episode, in_axes=(0, None, None))(
