@@ -275,12 +275,18 @@ class MjxEnv(Env):
         return self.mj_model.actuator_ctrlrange[:, 1].astype(np.float32)
 
     def pipeline_init(self, qpos: jax.Array, qvel: jax.Array):
+        """mjx.Data at this (qpos, qvel) with zero ctrl, and its kinematics (body poses, the
+        normalised quaternions). Not `mjx.forward`: every `mjx.step` starts with a forward pass
+        from qpos, qvel, ctrl and the solver's warm start, which forward leaves at zero, so the
+        steps that follow are the same either way (tests/envs/test_pointmaze.py), and the collision and
+        constraint solve that forward would add were most of a reset's compile time. Accelerations,
+        contacts and constraint forces of the reset data are therefore zero until the first step."""
         from mujoco import mjx
 
         data = mjx.make_data(self.sys)
         data = data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32),
                             ctrl=jnp.zeros(self.mj_model.nu, jnp.float32))
-        return mjx.forward(self.sys, data)
+        return mjx.kinematics(self.sys, data)
 
     def physics_step(self, data, ctrl: jax.Array):
         """One physics step; override to add e.g. velocity clipping before it."""

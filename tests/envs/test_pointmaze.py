@@ -39,6 +39,29 @@ def test_model_is_small_and_contacts_are_ball_vs_walls(umaze):
         assert bool(collides) == name.startswith("wall_"), name
 
 
+def test_steps_after_pipeline_init_equal_steps_after_a_full_forward(umaze):
+    """`pipeline_init` runs only the kinematics, not `mjx.forward`: the steps that follow are
+    bit-identical, here from a start pressed into the east wall (a contact at the first step)."""
+    from mujoco import mjx
+
+    qpos, qvel = jnp.array([9.7, 0.3]), jnp.array([2.0, -1.0])
+    # committed to the device like `full` (forward's model arrays are), so `roll` compiles once
+    light = jax.device_put(jax.jit(umaze.pipeline_init)(qpos, qvel), jax.devices()[0])
+    full = jax.jit(mjx.forward)(umaze.sys, light)  # what pipeline_init ran before (warm start still 0)
+    np.testing.assert_array_equal(light.qpos, full.qpos)
+    np.testing.assert_array_equal(light.xpos, full.xpos)  # body poses are there before a step
+    actions = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (6, 2)), jnp.float32).at[0].set(1.0)
+
+    @jax.jit
+    def roll(data):
+        return jax.lax.scan(lambda d, a: (umaze.pipeline_step(d, a),) * 2, data, actions)[1]
+
+    a, b = roll(light), roll(full)
+    assert float(jnp.max(jnp.abs(b.qfrc_constraint[0]))) > 0  # the wall pushed back at the first step
+    for field in ("qpos", "qvel", "qacc", "qacc_warmstart", "time"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
 def test_mjx_matches_cpu_mujoco(umaze):
     """Same initial state, same actions (driving into walls and along them), 100 env steps."""
     rng = np.random.default_rng(0)
