@@ -7,6 +7,9 @@ actions (the ball/ant keeps hitting walls, so contacts are exercised), started f
 cells; called once to compile, then `reps` times; the median call gives batch * steps / t.
 CPU MuJoCo: a Python loop of `mj_step` (n_frames per env step, with the env's own per-substep
 velocity clip for PointMaze) on `env.mj_model`, the same model MJX runs.
+`--auto-reset`: also the training wrapper (`wrap_for_training`: episodes of 1 000 steps and a
+fresh reset computed every step, as SAC, PPO and data generation step), next to the same wrapper
+on the env whose reset runs a full `mjx.forward` (the code before e3c0196), in the same run.
 """
 
 from __future__ import annotations
@@ -27,10 +30,25 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')}".rstrip(":")
 
 
-def bench_mjx(env, batch: int, steps: int, reps: int = 3) -> float:
-    from opal_jax.envs.core import VmapWrapper
+def forward_reset(env):
+    """A shallow copy of `env` whose `pipeline_init` ends with a full `mjx.forward` (what it ran
+    before e3c0196): the reference of the auto-reset rows. The steps are the same."""
+    import copy
 
-    venv = VmapWrapper(env)
+    from mujoco import mjx
+
+    ref = copy.copy(env)
+    ref.pipeline_init = lambda qpos, qvel: mjx.forward(env.sys, env.pipeline_init(qpos, qvel))
+    return ref
+
+
+def bench_mjx(env, batch: int, steps: int, reps: int = 3, auto_reset: bool = False) -> tuple[float, float]:
+    """(env steps/s of `batch` envs, seconds of the reset and the first call, compiles included);
+    `auto_reset`: through `wrap_for_training` (episodes of 1 000 steps, a reset computed every
+    step) instead of the bare `VmapWrapper`."""
+    from opal_jax.envs.core import VmapWrapper, wrap_for_training
+
+    venv = wrap_for_training(env, 1000, batch) if auto_reset else VmapWrapper(env)
     low, high = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
 
     def roll(state, key):
@@ -40,15 +58,17 @@ def bench_mjx(env, batch: int, steps: int, reps: int = 3) -> float:
 
         return jax.lax.scan(f, state, jax.random.split(key, steps))[0]
 
+    t0 = time.perf_counter()
     state = jax.jit(venv.reset)(jax.random.split(jax.random.PRNGKey(0), batch))
     run = jax.jit(roll)
     state = jax.block_until_ready(run(state, jax.random.PRNGKey(1)))  # compile + warm up
+    first_s = time.perf_counter() - t0
     times = []
     for r in range(reps):
         t = time.perf_counter()
         state = jax.block_until_ready(run(state, jax.random.PRNGKey(2 + r)))
         times.append(time.perf_counter() - t)
-    return batch * steps / statistics.median(times)
+    return batch * steps / statistics.median(times), first_s
 
 
 def bench_cpu_mujoco(env, steps: int) -> float:
@@ -73,9 +93,11 @@ def bench_cpu_mujoco(env, steps: int) -> float:
 
 
 def run(quick: bool = False, envs: list[str] | None = None, batches: tuple[int, ...] | None = None,
-        steps: int | None = None, reps: int | None = None) -> list[dict]:
+        steps: int | None = None, reps: int | None = None, auto_reset: bool = False) -> list[dict]:
     """Rows {what, env, batch, steps_per_s, device, steps_timed}. `steps` (env steps per timed
-    call) and `reps` override the defaults, e.g. few steps for 4 096 ants on a CPU."""
+    call) and `reps` override the defaults, e.g. few steps for 4 096 ants on a CPU. `auto_reset`
+    adds rows 'mjx_auto_reset/<env>' and 'mjx_auto_reset_forward_reset/<env>' per batch. MJX rows
+    also hold `first_call_s`: the reset and the first call, both compiles included."""
     from opal_jax.envs.registry import make_env
 
     if envs is None:
@@ -99,10 +121,14 @@ def run(quick: bool = False, envs: list[str] | None = None, batches: tuple[int, 
         print(json.dumps(rows[-1]), flush=True)
         for b in batches:
             n = steps or ((20 if b >= 256 else 50) if quick else (100 if b <= 256 else 50))
-            rows.append({"what": f"mjx/{name}", "env": name, "batch": b,
-                         "steps_per_s": bench_mjx(env, b, n, reps=reps or (2 if quick else 3)), "device": _device(),
-                         "steps_timed": b * n})
-            print(json.dumps(rows[-1]), flush=True)
+            cases = [("mjx", env, False)]
+            if auto_reset:
+                cases += [("mjx_auto_reset", env, True), ("mjx_auto_reset_forward_reset", forward_reset(env), True)]
+            for what, e, ar in cases:
+                rate, first_s = bench_mjx(e, b, n, reps=reps or (2 if quick else 3), auto_reset=ar)
+                rows.append({"what": f"{what}/{name}", "env": name, "batch": b, "steps_per_s": rate,
+                             "device": _device(), "steps_timed": b * n, "first_call_s": round(first_s, 2)})
+                print(json.dumps(rows[-1]), flush=True)
     return rows
 
 
@@ -113,12 +139,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batches", default=None, help="comma-separated parallel envs (default 1,256,4096)")
     p.add_argument("--steps", type=int, default=None, help="env steps per timed call")
     p.add_argument("--reps", type=int, default=None, help="timed calls (the median is reported)")
+    p.add_argument("--auto-reset", action="store_true",
+                   help="also the training wrapper (a reset every step), next to it with a full-forward reset")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     batches = tuple(int(b) for b in args.batches.split(",")) if args.batches else None
-    rows = run(args.quick, args.envs, batches, args.steps, args.reps)
+    rows = run(args.quick, args.envs, batches, args.steps, args.reps, args.auto_reset)
     for r in rows:
-        print(f"{r['what']:<36} batch {r['batch']:>5}  {r['steps_per_s']:>12,.0f} env steps/s  {r['device']}")
+        first = f"  first call {r['first_call_s']:.1f} s" if "first_call_s" in r else ""
+        print(f"{r['what']:<52} batch {r['batch']:>5}  {r['steps_per_s']:>12,.0f} env steps/s  {r['device']}{first}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)
