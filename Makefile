@@ -23,8 +23,10 @@ DEVICES ?= 1
 # workers on CI's 2 cores take ~0.7x the wall-clock of one (614 s against 888 s, 2026-12-16)
 TEST_WORKERS ?= 2
 # the suite compiles far more than it runs: XLA:CPU's LLVM at -O1 (not the default -O2) took
-# 776 s instead of 1007 s for the whole suite on 2 cores (2026-12-20); the programs compute the
-# same (O1 and O2 gave identical SAC+OPAL metrics, docs/notes/sharding.md). Training runs keep -O2.
+# tests/experiments/test_online.py::test_tiny_cli_run alone from 127 s to 104 s, and the whole
+# suite on 2 cores from 1007 s to 776 s (2026-12-20; that run's subprocess tests already had the
+# cheaper reset of e3c0196). O1 and O2 gave identical SAC+OPAL metrics (docs/notes/sharding.md).
+# Training runs keep -O2.
 TEST_XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false --xla_backend_optimization_level=1
 
 .PHONY: help install demo test lint data expert pretrain offline table imitation online bench clean clean-runs
