@@ -210,37 +210,44 @@ _FIDELITY = textwrap.dedent("""
     import json, numpy as np, jax, jax.numpy as jnp, mujoco
     from mujoco import mjx
     from opal_jax.envs import antmaze
-    env = antmaze.AntMaze("umaze")
-    m, mx = env.mj_model, mjx.put_model(env.mj_model)
 
-    def rollout(qpos, qvel, actions):
-        data = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qvel))
-        def one(d, a):
-            d = jax.lax.scan(lambda d, _: (mjx.step(mx, d.replace(ctrl=a)), None), d, None, antmaze.FRAME_SKIP)[0]
-            return d, d.qpos[:2]
-        return jax.lax.scan(one, data, actions)[1]
+    def compare(physics, y0, vy0, amp, tilt_deg):
+        m = antmaze.AntMaze("umaze", physics=physics).mj_model
+        mx = mjx.put_model(m)
 
-    roll = jax.jit(rollout)
-    t = np.arange(100) * 0.1
-    gait = np.stack([np.sin(2 * np.pi * 0.8 * t + k * np.pi / 4) for k in range(8)], 1)
-    out = {}
-    for name, y0, vy0, amp in (("floor", 0.0, 0.0, 1.0), ("wall", -0.6, -3.0, 0.5)):
-        qpos = np.r_[0, y0, 0.75, 1, 0, 0, 0, np.zeros(8)]
+        def rollout(qpos, qvel, actions):
+            data = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qvel))
+            def one(d, a):
+                d = jax.lax.scan(lambda d, _: (mjx.step(mx, d.replace(ctrl=a)), None), d, None, antmaze.FRAME_SKIP)[0]
+                return d, d.qpos[:2]
+            return jax.lax.scan(one, data, actions)[1]
+
+        h = np.deg2rad(tilt_deg) / 2  # rolled about x
+        qpos = np.r_[0, y0, 0.75, np.cos(h), np.sin(h), 0, 0, np.zeros(8)]
         qvel = np.r_[0, vy0, np.zeros(12)]
-        xy = np.asarray(roll(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(amp * gait)))
+        xy = np.asarray(jax.jit(rollout)(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(amp * gait)))
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:] = qpos, qvel
         mujoco.mj_forward(m, d)
-        ref, wall_steps = [], 0
+        upper = {m.geom(i).name for i in range(m.ngeom) if m.geom(i).name.startswith("aux") or m.geom(i).name.endswith("leg_geom")}
+        ref, wall_steps, upper_steps = [], 0, 0
         for a in amp * gait:
             d.ctrl[:] = a
             for _ in range(antmaze.FRAME_SKIP):
                 mujoco.mj_step(m, d)
             ref.append(d.qpos[:2].copy())
-            wall_steps += any("wall" in m.geom(c.geom1).name + m.geom(c.geom2).name for c in d.contact[:d.ncon])
+            touching = {m.geom(g).name for c in d.contact[:d.ncon] for g in (c.geom1, c.geom2)}
+            wall_steps += any("wall" in n for n in touching)
+            upper_steps += bool(touching & upper)
         err = np.linalg.norm(xy - np.array(ref), axis=1)
-        out[name] = {"err": err.tolist(), "wall_steps": int(wall_steps), "min_y": float(np.min(np.array(ref)[:, 1])),
-                     "travel": float(np.linalg.norm(ref[-1] - qpos[:2]))}
+        return {"err": err.tolist(), "wall_steps": int(wall_steps), "upper_leg_steps": int(upper_steps),
+                "min_y": float(np.min(np.array(ref)[:, 1])), "travel": float(np.linalg.norm(ref[-1] - qpos[:2]))}
+
+    t = np.arange(100) * 0.1
+    gait = np.stack([np.sin(2 * np.pi * 0.8 * t + k * np.pi / 4) for k in range(8)], 1)
+    feet, every = antmaze.PhysicsConfig(), antmaze.PhysicsConfig(contacts="all", max_geom_pairs=-1)
+    out = {"floor": compare(feet, 0.0, 0.0, 1.0, 0.0), "wall": compare(feet, -0.6, -3.0, 0.5, 0.0),
+           "all_rolled_wall": compare(every, -0.6, -3.0, 0.8, 135.0)}
     print("RESULT" + json.dumps(out))
 """)
 
@@ -252,6 +259,10 @@ def test_mjx_matches_cpu_mujoco():
 
     Floor only: a full-amplitude gait for 100 steps (10 s). Walls: the ant is thrown at a wall
     and then walks along it; the trajectories agree while it touches the wall (first 50 steps).
+    D4RL's contact set (every geom collides, no cull): the ant rolled onto its back is thrown at
+    the wall, so upper legs touch floor and wall; it agrees over the same 50 steps. (Later, a
+    contact that chatters on and off between substeps can flip in one simulator only, and the
+    two then part: the 50-step window is for that, in every case.)
     """
     env = {**os.environ, "JAX_ENABLE_X64": "1", "PYTHONPATH": ROOT,
            "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}
@@ -262,8 +273,10 @@ def test_mjx_matches_cpu_mujoco():
     import json
 
     out = json.loads(line[0][len("RESULT"):])
-    floor, wall = out["floor"], out["wall"]
+    floor, wall, rolled = out["floor"], out["wall"], out["all_rolled_wall"]
     assert floor["travel"] > 0.3  # the gait moves the ant
     assert max(floor["err"]) < 5e-3, floor["err"]
     assert wall["wall_steps"] >= 1 and wall["min_y"] > -2.0  # touched the wall at y = -2, not crossed
     assert max(wall["err"][:50]) < 5e-3, wall["err"][:50]
+    assert rolled["wall_steps"] >= 1 and rolled["upper_leg_steps"] >= 1 and rolled["min_y"] > -2.0
+    assert max(rolled["err"][:50]) < 5e-3, rolled["err"][:50]
