@@ -560,6 +560,7 @@ def plot_curves(path: str, steps, success, title: str) -> str:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     y = 100 * np.asarray(success, float)  # (S, T)
     fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -569,6 +570,7 @@ def plot_curves(path: str, steps, success, title: str) -> str:
     ax.plot(steps, m, color="C0", lw=2, label=f"mean of {y.shape[0]} seeds")
     ax.fill_between(steps, m - s, m + s, color="C0", alpha=0.2, label="+- std")
     ax.set_xlabel("updates")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 1M: six-digit ticks run together
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-2, 102)
     ax.set_title(title, fontsize=9)

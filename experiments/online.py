@@ -408,6 +408,7 @@ def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for method, r in results.items():
@@ -419,6 +420,7 @@ def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
             ys = 100 * np.asarray(r["curves"]["success_sampled"], float)
             ax.plot(x, ys.mean(0), ls="--", color=line.get_color(), label=f"{method} (sampled)")
     ax.set_xlabel("low-level env steps")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 500k, 2M
     ax.set_ylabel("success rate (%)")
     ax.set_title(title)
     ax.legend()
