@@ -18,6 +18,9 @@
 # interval of that run (25000 updates). A PLAN item TAG=METHOD:SECONDS runs METHOD with
 # `--tag TAG` and the extra flags in $ARGS_TAG (results/<env>/TAG.json, run dir runs/gpu/<env>/TAG),
 # e.g. ARGS_cql_opal_r1="--reward-scale 1 --reward-shift -1" and "cql_opal_r1=cql_opal:300".
+# PRIMITIVES=DIR instead of PRETRAIN hands saved primitives (one set, a primitives/seed_<i> folder
+# carried in, e.g. under .whl/) to cql_opal as they are: no pretraining, so two calls' arms
+# share one set.
 # Run from the repo root on the device machine (the `run`
 # tool, carry=[".whl"]).
 set -u
@@ -28,12 +31,18 @@ for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before a
   m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
     || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
 done
+if [ -n "${PRIMITIVES:-}" ]; then  # also before any device time goes
+  [ -z "${PRETRAIN:-}" ] || { echo "offline_antmaze.sh: set PRETRAIN or PRIMITIVES, not both"; exit 2; }
+  [ -f "$PRIMITIVES/config.json" ] || { echo "offline_antmaze.sh: PRIMITIVES=$PRIMITIVES has no config.json"; exit 2; }
+fi
 . experiments/gpu/setup.sh
 DATA=data/$ENV.hdf5
 ensure_data "$ENV"
 echo "data ready after $(since) s"
 OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
-if [ -n "${PRETRAIN:-}" ]; then
+if [ -n "${PRIMITIVES:-}" ]; then
+  PRIM_ARGS="--primitives $PRIMITIVES"
+elif [ -n "${PRETRAIN:-}" ]; then
   PSEEDS=${PRETRAIN_SEEDS:-0,1,2,3}
   [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds "$PSEEDS" --paper \
     --batch-size 256 ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
