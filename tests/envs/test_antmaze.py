@@ -260,9 +260,9 @@ def test_mjx_matches_cpu_mujoco():
     Floor only: a full-amplitude gait for 100 steps (10 s). Walls: the ant is thrown at a wall
     and then walks along it; the trajectories agree while it touches the wall (first 50 steps).
     D4RL's contact set (every geom collides, no cull): the ant rolled onto its back is thrown at
-    the wall, so upper legs touch floor and wall; it agrees over the same 50 steps. (Later, a
-    contact that chatters on and off between substeps can flip in one simulator only, and the
-    two then part: the 50-step window is for that, in every case.)
+    the wall, so its upper legs touch too (geoms that never collide in our set); it agrees over
+    the same 50 steps. (Later, a contact that chatters on and off between substeps can be on in
+    one simulator only, and the two then part: the wall cases check 50 steps for that.)
     """
     env = {**os.environ, "JAX_ENABLE_X64": "1", "PYTHONPATH": ROOT,
            "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}
