@@ -211,7 +211,7 @@ _FIDELITY = textwrap.dedent("""
     from mujoco import mjx
     from opal_jax.envs import antmaze
 
-    def compare(physics, y0, vy0, amp, tilt_deg):
+    def simulator(physics):  # the CPU model and its MJX rollout, jitted once for every case on it
         m = antmaze.AntMaze("umaze", physics=physics).mj_model
         mx = mjx.put_model(m)
 
@@ -222,10 +222,14 @@ _FIDELITY = textwrap.dedent("""
                 return d, d.qpos[:2]
             return jax.lax.scan(one, data, actions)[1]
 
+        return m, jax.jit(rollout)
+
+    def compare(sim, y0, vy0, amp, tilt_deg):
+        m, roll = sim
         h = np.deg2rad(tilt_deg) / 2  # rolled about x
         qpos = np.r_[0, y0, 0.75, np.cos(h), np.sin(h), 0, 0, np.zeros(8)]
         qvel = np.r_[0, vy0, np.zeros(12)]
-        xy = np.asarray(jax.jit(rollout)(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(amp * gait)))
+        xy = np.asarray(roll(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(amp * gait)))
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:] = qpos, qvel
         mujoco.mj_forward(m, d)
@@ -245,7 +249,8 @@ _FIDELITY = textwrap.dedent("""
 
     t = np.arange(100) * 0.1
     gait = np.stack([np.sin(2 * np.pi * 0.8 * t + k * np.pi / 4) for k in range(8)], 1)
-    feet, every = antmaze.PhysicsConfig(), antmaze.PhysicsConfig(contacts="all", max_geom_pairs=-1)
+    feet = simulator(antmaze.PhysicsConfig())
+    every = simulator(antmaze.PhysicsConfig(contacts="all", max_geom_pairs=-1))
     out = {"floor": compare(feet, 0.0, 0.0, 1.0, 0.0), "wall": compare(feet, -0.6, -3.0, 0.5, 0.0),
            "all_rolled_wall": compare(every, -0.6, -3.0, 0.8, 135.0)}
     print("RESULT" + json.dumps(out))
