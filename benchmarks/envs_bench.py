@@ -9,7 +9,7 @@ CPU MuJoCo: a Python loop of `mj_step` (n_frames per env step, with the env's ow
 velocity clip for PointMaze) on `env.mj_model`, the same model MJX runs.
 `--auto-reset`: also the training wrapper (`wrap_for_training`: episodes of 1 000 steps and a
 fresh reset computed every step, as SAC, PPO and data generation step), next to the same wrapper
-on the env whose reset runs a full `mjx.forward` (the code before e3c0196), in the same run.
+on the env whose reset ends with a full `mjx.forward` (`forward_reset`), in the same run.
 """
 
 from __future__ import annotations
@@ -31,8 +31,10 @@ def _device() -> str:
 
 
 def forward_reset(env):
-    """A shallow copy of `env` whose `pipeline_init` ends with a full `mjx.forward` (what it ran
-    before e3c0196): the reference of the auto-reset rows. The steps are the same."""
+    """A shallow copy of `env` whose `pipeline_init` ends with a full `mjx.forward`, the
+    reference of the auto-reset rows. Before e3c0196 the reset ran that forward alone; here it
+    follows the kinematics, which forward computes again (one pass more than the old code).
+    The steps are the same."""
     import copy
 
     from mujoco import mjx
