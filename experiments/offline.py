@@ -555,6 +555,37 @@ def success_curves(eval_csv: str, eval_log: dict, n: int) -> dict:
     return {"step": steps, "success": [[by_step[s][i] for s in steps] for i in range(n)]}
 
 
+def return_bounds(reward_scale: float, reward_shift: float, discount: float) -> tuple[float, float]:
+    """The discounted returns a sparse 0/1 reward shaped to `scale * r + shift` allows, per env step
+    `discount`: [min(0, r'_min), max(0, r'_max)] / (1 - discount). A latent window's reward
+    (`scale * sum gamma^t r_t + shift * sum gamma^t`) with gamma^c per high-level step spans the
+    same range; the 0 covers episodes that end early."""
+    lo, hi = sorted((reward_shift, reward_scale + reward_shift))
+    return min(0.0, lo) / (1.0 - discount), max(0.0, hi) / (1.0 - discount)
+
+
+def critic_check(history: list[dict], n: int, bounds: tuple[float, float], tolerance: float = 0.5) -> dict | None:
+    """Each run's last logged Q on the data's actions (`q_data`, or IQL's `q`) against the returns
+    the shaped reward allows (`return_bounds`). A value outside them by more than `tolerance` times
+    their width marks a critic that diverged or whose conservatism swamps the reward, so that its
+    success rate does not measure the method. None when the learner logs no Q (BC) or no update
+    ran in this call."""
+    key = next((k for k in ("q_data", "q") if any(k in r for r in history)), None)
+    if key is None:
+        return None
+    last: dict[int, tuple[int, float]] = {}
+    for r in history:
+        if key in r and 0 <= int(r["run"]) < n and int(r["step"]) >= last.get(int(r["run"]), (-1, 0.0))[0]:
+            last[int(r["run"])] = (int(r["step"]), float(r[key]))
+    if len(last) < n:
+        return None
+    lo, hi = bounds
+    slack = tolerance * (hi - lo)
+    q = [last[i][1] for i in range(n)]
+    return {"metric": key, "step": max(s for s, _ in last.values()), "q": q, "return_bounds": [lo, hi],
+            "tolerance": tolerance, "outside": [bool(v < lo - slack or v > hi + slack) for v in q]}
+
+
 def plot_curves(path: str, steps, success, title: str) -> str:
     import matplotlib
 
@@ -685,6 +716,17 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     # the ant: the fraction of each seed's final episodes that ended with the ant on its back
     flipped = {"final_flipped": [float(np.mean(final["flipped"][i])) for i in range(n)]} if "flipped" in final else {}
     wall = time.time() - t_start
+    critic = None
+    # BC has no critic; a soft backup adds entropy to Q, which the reward does not bound
+    if cfg.reward_scale is not None and cfg.reward_shift is not None and not getattr(lcfg, "backup_entropy", False):
+        critic = critic_check(res.history, n, return_bounds(cfg.reward_scale, cfg.reward_shift, cfg.discount))
+    if critic is not None and any(critic["outside"]):
+        bad = ", ".join(f"seed {seeds[i]}: {v:.4g}" for i, v in enumerate(critic["q"]) if critic["outside"][i])
+        lo, hi = critic["return_bounds"]
+        print(f"[offline] warning: {tag}'s Q on the data's actions ({bad}, step {critic['step']}) is far outside the "
+              f"returns its reward allows, [{lo:.4g}, {hi:.4g}]: the critic diverged or its conservatism swamps "
+              f"the reward, so these seeds' success rates do not measure the method ('critic_check' in the "
+              f"results file)", flush=True)
 
     results_dir = os.path.join(cfg.results_dir, spec.dataset_name)
     os.makedirs(results_dir, exist_ok=True)
@@ -700,6 +742,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "updates_done": int(res.steps_done), "stopped_by_time_limit": bool(res.steps_done < int(cfg.num_updates)),
         "final_success_mean": float(np.mean(final_success)), "final_success_std": float(np.std(final_success)),
         "mean_steps_to_success": steps_to_success,
+        "critic_check": critic,
         "curves": curves,
         "config": dataclasses.asdict(cfg),
         "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(lcfg).items()},

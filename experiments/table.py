@@ -127,6 +127,18 @@ def cell(success: list[float]) -> str:
     return txt if s.size == 4 else f"{txt} ({s.size})"
 
 
+CRITIC_NOTE = ("[Q out k/n]: in k of the n seeds, Q on the data's actions ended far outside the returns the "
+               "shaped reward allows (`critic_check` in the results file): a diverged critic, whose success "
+               "rate does not measure the method.")
+
+
+def critic_flag(r: dict) -> str:
+    """' [Q out k/n]' when the run's `critic_check` (experiments/offline.py) flagged k of its n
+    seeds; '' otherwise and for files from before the check."""
+    flags = [bool(o) for p in r.get("_parts", [r]) for o in ((p.get("critic_check") or {}).get("outside") or [])]
+    return f" [Q out {sum(flags)}/{len(flags)}]" if any(flags) else ""
+
+
 def offline_table(rows: list[dict], last: int = 1) -> str:
     by_env: dict[str, dict[str, dict]] = {}
     for r in rows:
@@ -139,8 +151,8 @@ def offline_table(rows: list[dict], last: int = 1) -> str:
     lines = ["| Environment | " + " | ".join(name for _, name in cols) + " |",
              "|---|" + "---|" * len(cols)]
     for e in envs:
-        lines.append(f"| {e} | " + " | ".join(cell(seed_success(by_env[e][k], last)) if k in by_env[e] else "-"
-                                           for k, _ in cols) + " |")
+        lines.append(f"| {e} | " + " | ".join(cell(seed_success(by_env[e][k], last)) + critic_flag(by_env[e][k])
+                                           if k in by_env[e] else "-" for k, _ in cols) + " |")
     paper_envs = [e for e in envs if e in PAPER]
     if paper_envs:
         for e in paper_envs:
@@ -151,6 +163,8 @@ def offline_table(rows: list[dict], last: int = 1) -> str:
              f"mean of each seed's last {last} evaluations; the final one where a file has fewer")
     lines.append(f"Success rate (%, {which}), mean +- std over seeds (number of seeds in brackets when not 4), "
                  f"{_episodes(rows)} evaluation episodes per seed.")
+    if any(critic_flag(by_env[e][k]) for e in envs for k, _ in cols if k in by_env[e]):
+        lines.append(CRITIC_NOTE)
     return "\n".join(lines)
 
 
@@ -167,8 +181,10 @@ def other_table(rows: list[dict], last: int = 1) -> str:
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
     for r in sorted(other, key=lambda r: (r["env"], r["tag"])):
         wall = wall_clock(r)
-        lines.append(f"| {r['env']} | {r['tag']} | {cell(seed_success(r, last))} | {len(r['final_success'])} | "
-                     f"{r.get('device', '?')} | {'-' if wall is None else f'{wall:.0f}'} |")
+        lines.append(f"| {r['env']} | {r['tag']} | {cell(seed_success(r, last))}{critic_flag(r)} | "
+                     f"{len(r['final_success'])} | {r.get('device', '?')} | {'-' if wall is None else f'{wall:.0f}'} |")
+    if any(critic_flag(r) for r in other):
+        lines += ["", CRITIC_NOTE]
     return "\n".join(lines)
 
 

@@ -97,9 +97,12 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert out["high_level_discount"] == pytest.approx(0.99 ** 4)
     assert all(os.path.exists(p) for p in out["plots"])
     assert out["command"].startswith("python -m opal_jax offline")
+    lo, hi = out["critic_check"]["return_bounds"]  # the preset's r - 1 with gamma 0.99
+    assert (lo, hi) == pytest.approx((-100.0, 0.0)) and len(out["critic_check"]["q"]) == 2
 
     bc = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
     assert bc["method"] == "bc" and len(bc["final_success"]) == 2
+    assert bc["critic_check"] is None  # BC has no critic
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
 
@@ -343,3 +346,41 @@ def test_the_same_setting_builds_the_same_functions_so_a_resume_reuses_its_compi
     assert offline.build_learner(cfg, 3, 2, latent=True, z_scales=[2.0, 1.0])[0] is not init
     assert offline.make_evaluator(dataclasses.replace(cfg, eval_episodes=3), act, prim_config=pcfg)[0] is not \
         offline.make_evaluator(cfg, act, prim_config=pcfg)[0]
+
+
+def test_return_bounds_of_the_shaped_sparse_reward():
+    assert offline.return_bounds(1.0, -1.0, 0.99) == pytest.approx((-100.0, 0.0))
+    assert offline.return_bounds(10.0, -5.0, 0.99) == pytest.approx((-500.0, 500.0))
+    assert offline.return_bounds(1.0, 0.0, 0.9) == pytest.approx((0.0, 10.0))  # 0 to 1 per step
+    assert offline.return_bounds(-2.0, 0.0, 0.5) == pytest.approx((-4.0, 0.0))  # a negated reward
+
+
+def test_critic_check_flags_only_the_runs_whose_last_q_is_far_outside_the_bounds():
+    hist = [{"step": 1000, "run": 0, "q_data": -5000.0}, {"step": 1000, "run": 1, "q_data": -3000.0},
+            {"step": 2000, "run": 0, "q_data": -102.0}, {"step": 2000, "run": 1, "q_data": -3000.0},
+            {"step": 2000, "run": 0, "eval/success": 0.5}]
+    out = offline.critic_check(hist, 2, (-100.0, 0.0))
+    assert out["metric"] == "q_data" and out["step"] == 2000
+    assert out["q"] == [-102.0, -3000.0]  # each run's last logged value, not its worst
+    assert out["outside"] == [False, True]  # -102 is inside the 50-unit slack, -3000 is not
+    assert offline.critic_check(hist, 2, (-100.0, 0.0), tolerance=0.0)["outside"] == [True, True]
+    iql = [{"step": 10, "run": 0, "q": 60.0}]
+    assert offline.critic_check(iql, 1, (-100.0, 0.0))["outside"] == [True]  # above the best return
+    assert offline.critic_check([{"step": 10, "run": 0, "bc_loss": 1.0}], 1, (-1.0, 0.0)) is None
+    assert offline.critic_check(hist[:1], 2, (-100.0, 0.0)) is None  # run 1 logged nothing
+
+
+def test_table_marks_a_row_whose_critic_left_the_reward_bounds(tmp_path):
+    d = tmp_path / "res" / "pointmaze-umaze-diverse"
+    d.mkdir(parents=True)
+    check = {"metric": "q_data", "step": 10, "q": [-3000.0, -90.0], "return_bounds": [-100.0, 0.0],
+             "tolerance": 0.5, "outside": [True, False]}
+    (d / "cql_opal_c1.json").write_text(json.dumps({"final_success": [0.0, 0.0], "critic_check": check}))
+    (d / "cql_opal.json").write_text(json.dumps({"final_success": [0.5, 0.5], "critic_check": {**check,
+                                                 "outside": [False, False]}}))
+    (d / "cql.json").write_text(json.dumps({"final_success": [0.1, 0.1]}))  # a file from before the check
+    md = table.render(str(tmp_path / "res"), with_details=False)
+    assert "| 0.0 +- 0.0 (2) [Q out 1/2] |" in md and table.CRITIC_NOTE in md
+    assert "| 50.0 +- 0.0 (2) |" in md and "| 10.0 +- 0.0 (2) |" in md  # unflagged rows carry no mark
+    (d / "cql_opal_c1.json").unlink()
+    assert table.CRITIC_NOTE not in table.render(str(tmp_path / "res"), with_details=False)
