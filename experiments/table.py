@@ -128,8 +128,8 @@ def cell(success: list[float]) -> str:
 
 
 CRITIC_NOTE = ("[Q out k/n]: in k of the n seeds, Q on the data's actions ended far outside the returns the "
-               "shaped reward allows (`critic_check` in the results file): a diverged critic, whose success "
-               "rate does not measure the method.")
+               "shaped reward allows (`critic_check` in the results file): the critic diverged or its "
+               "conservatism swamps the reward, so those seeds' success does not measure the method.")
 
 
 def critic_flag(r: dict) -> str:
