@@ -573,10 +573,8 @@ def critic_check(history: list[dict], n: int, bounds: tuple[float, float], toler
     key = next((k for k in ("q_data", "q") if any(k in r for r in history)), None)
     if key is None:
         return None
-    last: dict[int, tuple[int, float]] = {}
-    for r in history:
-        if key in r and 0 <= int(r["run"]) < n and int(r["step"]) >= last.get(int(r["run"]), (-1, 0.0))[0]:
-            last[int(r["run"])] = (int(r["step"]), float(r[key]))
+    # `train` appends its rows in step order: a run's later row replaces its earlier ones
+    last = {int(r["run"]): (int(r["step"]), float(r[key])) for r in history if key in r and 0 <= int(r["run"]) < n}
     if len(last) < n:
         return None
     lo, hi = bounds
