@@ -6,6 +6,12 @@ per method, success rate in % as mean +- std over seeds, seed count in brackets 
 imitation, online RL, ablations with their own tags) go into a second table, one row per
 (environment, method).
 
+A column of one environment can be filled from a tagged file instead of `<column>.json`:
+`results/<env>/table.json` holds `{"columns": {"cql_opal": "cql_opal_r1_fixed5"}}` (the file of
+record for that cell), and the cell names the file it came from. A run that stopped before its
+configured updates (a time limit) shows where it stopped, `@161k`: cells at different budgets
+do not compare.
+
 More seeds of a method run later go into their own file, `<tag>_s<first>to<last>.json` (or
 `<tag>_s<seed>.json`), which is its own row; `--pool` merges such files into the `<tag>` row of
 their environment (e.g. `cql_opal.json` seeds 0-3 + `cql_opal_s4to7.json` seeds 4-7 = 8 seeds).
@@ -139,10 +145,59 @@ def critic_flag(r: dict) -> str:
     return f" [Q out {sum(flags)}/{len(flags)}]" if any(flags) else ""
 
 
-def offline_table(rows: list[dict], last: int = 1) -> str:
+def _short(n: int) -> str:
+    return f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1e3:g}k" if n >= 1000 else str(n)
+
+
+def budget_flag(r: dict) -> str:
+    """' @161k' when the run stopped (time limit) before the updates its config asked for; '' when
+    it finished or the file does not say (imitation, online). A pooled row lists its files' stops."""
+    stops = []
+    for p in r.get("_parts", [r]):
+        done, target = p.get("updates_done"), (p.get("config") or {}).get("num_updates")
+        if done is not None and target is not None and done < target:
+            stops.append(_short(int(done)))
+    return f" @{'/'.join(dict.fromkeys(stops))}" if stops else ""
+
+
+BUDGET_NOTE = ("@N: the run stopped at N updates, before the budget its config asked for (time-limited "
+               "device calls); cells at different budgets do not compare.")
+
+
+def load_picks(results_dir: str, rows: list[dict]) -> dict[str, dict[str, str]]:
+    """{env: {column: tag}} from every results/<env>/table.json (`{"columns": {column: tag}}`).
+    Raises ValueError naming the file when a column is not a table column or the tag has no
+    results file in that environment."""
+    known = {k for k, _ in OFFLINE_COLUMNS}
+    tags = {(r["env"], r["tag"]) for r in rows}
+    picks = {}
+    for path in sorted(glob.glob(os.path.join(results_dir, "*", "table.json"))):
+        env = os.path.basename(os.path.dirname(path))
+        try:
+            with open(path) as f:
+                cols = json.load(f)["columns"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+            raise ValueError(f"table: {path}: expected {{\"columns\": {{column: tag}}}} ({e!r})") from None
+        for col, tag in cols.items():
+            if col not in known:
+                raise ValueError(f"table: {path}: {col!r} is not a column (one of {sorted(known)})")
+            if (env, tag) not in tags:
+                raise ValueError(f"table: {path}: column {col!r} names {tag!r}, but {env}/{tag}.json "
+                                 "has no results")
+        picks[env] = dict(cols)
+    return picks
+
+
+def offline_table(rows: list[dict], last: int = 1, picks: dict[str, dict[str, str]] | None = None) -> str:
     by_env: dict[str, dict[str, dict]] = {}
     for r in rows:
         by_env.setdefault(r["env"], {})[r["tag"]] = r
+    picked = {}  # (env, column) -> tag of a file of record other than <column>.json
+    for env, cols in (picks or {}).items():
+        for col, tag in cols.items():
+            if env in by_env and tag in by_env[env] and tag != col:
+                by_env[env][col] = by_env[env][tag]
+                picked[env, col] = tag
     known = {k for k, _ in OFFLINE_COLUMNS}
     envs = sorted(e for e, m in by_env.items() if known & set(m))
     if not envs:
@@ -151,7 +206,7 @@ def offline_table(rows: list[dict], last: int = 1) -> str:
     lines = ["| Environment | " + " | ".join(name for _, name in cols) + " |",
              "|---|" + "---|" * len(cols)]
     for e in envs:
-        lines.append(f"| {e} | " + " | ".join(cell(seed_success(by_env[e][k], last)) + critic_flag(by_env[e][k])
+        lines.append(f"| {e} | " + " | ".join(_offline_cell(by_env[e][k], last, picked.get((e, k)))
                                            if k in by_env[e] else "-" for k, _ in cols) + " |")
     paper_envs = [e for e in envs if e in PAPER]
     if paper_envs:
@@ -163,9 +218,20 @@ def offline_table(rows: list[dict], last: int = 1) -> str:
              f"mean of each seed's last {last} evaluations; the final one where a file has fewer")
     lines.append(f"Success rate (%, {which}), mean +- std over seeds (number of seeds in brackets when not 4), "
                  f"{_episodes(rows)} evaluation episodes per seed.")
-    if any(critic_flag(by_env[e][k]) for e in envs for k, _ in cols if k in by_env[e]):
+    shown = [by_env[e][k] for e in envs for k, _ in cols if k in by_env[e]]
+    if any(budget_flag(r) for r in shown):
+        lines.append(BUDGET_NOTE)
+    if picked:
+        lines.append("· <tag>.json: the cell comes from results/<env>/<tag>.json, named in that environment's "
+                     "table.json, not from <column>.json.")
+    if any(critic_flag(r) for r in shown):
         lines.append(CRITIC_NOTE)
     return "\n".join(lines)
+
+
+def _offline_cell(r: dict, last: int, picked: str | None) -> str:
+    return (cell(seed_success(r, last)) + budget_flag(r) + critic_flag(r)
+            + (f" · {picked}.json" if picked else ""))
 
 
 def _episodes(rows) -> str:
@@ -181,10 +247,12 @@ def other_table(rows: list[dict], last: int = 1) -> str:
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
     for r in sorted(other, key=lambda r: (r["env"], r["tag"])):
         wall = wall_clock(r)
-        lines.append(f"| {r['env']} | {r['tag']} | {cell(seed_success(r, last))}{critic_flag(r)} | "
+        lines.append(f"| {r['env']} | {r['tag']} | {cell(seed_success(r, last))}{budget_flag(r)}{critic_flag(r)} | "
                      f"{len(r['final_success'])} | {r.get('device', '?')} | {'-' if wall is None else f'{wall:.0f}'} |")
-    if any(critic_flag(r) for r in other):
-        lines += ["", CRITIC_NOTE]
+    notes = ([BUDGET_NOTE] if any(budget_flag(r) for r in other) else []) + \
+        ([CRITIC_NOTE] if any(critic_flag(r) for r in other) else [])
+    if notes:
+        lines += [""] + notes
     return "\n".join(lines)
 
 
@@ -207,7 +275,7 @@ def render(results_dir: str = "results", with_details: bool = True, last: int = 
         return f"(no results under {results_dir}/<env>/<method>.json yet)"
     rows = pool_rows(files) if pool else files
     parts = []
-    off = offline_table(rows, last)
+    off = offline_table(rows, last, load_picks(results_dir, rows))
     if off:
         parts += ["### Offline RL (paper Table 1 layout)", "", off]
     oth = other_table(rows, last)

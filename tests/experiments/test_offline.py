@@ -384,3 +384,45 @@ def test_table_marks_a_row_whose_critic_left_the_reward_bounds(tmp_path):
     assert "| 50.0 +- 0.0 (2) |" in md and "| 10.0 +- 0.0 (2) |" in md  # unflagged rows carry no mark
     (d / "cql_opal_c1.json").unlink()
     assert table.CRITIC_NOTE not in table.render(str(tmp_path / "res"), with_details=False)
+
+
+def test_table_shows_where_a_time_limited_run_stopped(tmp_path):
+    d = tmp_path / "res" / "pointmaze-umaze-diverse"
+    d.mkdir(parents=True)
+    (d / "cql.json").write_text(json.dumps({"final_success": [0.1, 0.3], "updates_done": 161000,
+                                            "config": {"num_updates": 1000000}}))
+    (d / "iql.json").write_text(json.dumps({"final_success": [0.5, 0.5], "updates_done": 1000000,
+                                            "config": {"num_updates": 1000000}}))
+    (d / "bc.json").write_text(json.dumps({"final_success": [0.0, 0.0]}))  # says nothing: no mark
+    md = table.render(str(tmp_path / "res"), with_details=False)
+    assert "| 20.0 +- 10.0 (2) @161k |" in md and table.BUDGET_NOTE in md
+    assert "| 50.0 +- 0.0 (2) |" in md and "| 0.0 +- 0.0 (2) |" in md  # finished, or no budget recorded
+    assert table.budget_flag({"updates_done": 2_500_000, "config": {"num_updates": 3_000_000}}) == " @2.5M"
+    (d / "cql.json").unlink()
+    assert table.BUDGET_NOTE not in table.render(str(tmp_path / "res"), with_details=False)
+
+
+def test_table_json_picks_the_file_of_record_for_a_cell(tmp_path):
+    d = tmp_path / "res" / "pointmaze-umaze-diverse"
+    d.mkdir(parents=True)
+    (d / "cql_opal.json").write_text(json.dumps({"final_success": [0.1, 0.1]}))
+    (d / "cql_opal_fixed5.json").write_text(json.dumps({"final_success": [0.9, 0.7]}))
+    res = str(tmp_path / "res")
+    assert "| 10.0 +- 0.0 (2) |" in table.render(res, with_details=False)
+    (d / "table.json").write_text(json.dumps({"columns": {"cql_opal": "cql_opal_fixed5"}}))
+    md = table.render(res, with_details=False)
+    offline_part, other_part = md.split("### Other experiments")
+    assert "| pointmaze-umaze-diverse | 80.0 +- 10.0 (2) · cql_opal_fixed5.json |" in offline_part
+    assert "10.0 +- 0.0" not in offline_part and "the cell comes from" in offline_part
+    assert "| cql_opal_fixed5 | 80.0 +- 10.0 (2) |" in other_part  # still listed as its own row
+    # a bad table.json is an error that names the file, not a silently different table
+    (d / "table.json").write_text(json.dumps({"columns": {"cql_opal": "cql_opal_typo"}}))
+    with pytest.raises(ValueError, match="table.json.*cql_opal_typo"):
+        table.render(res)
+    assert table.main(["--results-dir", res]) == 2
+    (d / "table.json").write_text(json.dumps({"columns": {"sac": "cql_opal_fixed5"}}))
+    with pytest.raises(ValueError, match="'sac' is not a column"):
+        table.render(res)
+    (d / "table.json").write_text("{not json")
+    with pytest.raises(ValueError, match="expected"):
+        table.render(res)
