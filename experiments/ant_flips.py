@@ -1,4 +1,4 @@
-"""Does the ant flip less with D4RL's contacts? Our controller, perturbed, with both contact sets.
+"""Does the ant flip less with D4RL's contacts or integrator? Our controller, perturbed, with each physics.
 
 Most failed antmaze episodes of our learned policies end with the ant on its back
 (docs/RESULTS.md). Our ant lets only the torso and the four ankles touch the floor
@@ -12,6 +12,9 @@ on the same keys:
   for the whole segment instead of the controller's (a wrong primitive for c = 10 steps).
 
     python -m experiments.ant_flips --episodes 64 --steps 1000 --out results/ant-arena/flip_contacts.json
+
+`--integrators Euler,RK4` runs every contact set with each integrator too (D4RL's ant uses RK4;
+ours Euler, for MJX speed: docs/notes/ant.md).
 
 Per setting it writes the fraction of episodes that were ever upside down (`antmaze.upside_down`;
 an ant on its back cannot get up), the mean step of the first flip, and the targets reached per
@@ -37,12 +40,13 @@ import numpy as np
 SETTINGS = ((0.1, 0.0), (0.5, 0.0), (1.0, 0.0), (0.0, 0.25), (0.0, 0.5), (0.1, 0.5))  # (noise, hold)
 
 
-def make_run(contacts: str, episodes: int, steps: int, hold_len: int):
-    """-> jitted `run(key, noise, hold) -> dict` of per-episode arrays for one contact set."""
+def make_run(contacts: str, episodes: int, steps: int, hold_len: int, integrator: str = "Euler"):
+    """-> jitted `run(key, noise, hold) -> dict` of per-episode arrays for one contact set and
+    integrator."""
     from opal_jax.envs import antmaze
     from opal_jax.envs.expert import AntGoalArena, load_controller
 
-    env = AntGoalArena(antmaze.PhysicsConfig(contacts=contacts))
+    env = AntGoalArena(antmaze.PhysicsConfig(contacts=contacts, integrator=integrator))
     controller, params = load_controller()
     n_seg = -(-steps // hold_len)
 
@@ -112,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=int, default=10, help="segment length of the 'hold' perturbation")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--contacts", default="feet,all")
+    p.add_argument("--integrators", default="Euler",
+                   help="comma-separated, each 'Euler' (ours) or 'RK4' (D4RL's); every contact set runs with each")
     p.add_argument("--settings", default=";".join(f"{n},{h}" for n, h in SETTINGS),
                    help="'noise,hold;noise,hold;...'")
     p.add_argument("--out", default="results/ant-arena/flip_contacts.json")
@@ -123,18 +129,21 @@ def main(argv: list[str] | None = None) -> int:
     contact_sets = args.contacts.split(",")
     if not set(contact_sets) <= set(CONTACTS):  # checked before the first (long) run, not after it
         raise ConfigError(f"--contacts: each of {CONTACTS}, got {args.contacts!r}")
+    integrators = args.integrators.split(",")
+    if not set(integrators) <= {"Euler", "RK4"}:
+        raise ConfigError(f"--integrators: each of ('Euler', 'RK4'), got {args.integrators!r}")
     if min(args.episodes, args.steps, args.hold) < 1:
         raise ConfigError("--episodes, --steps and --hold must be >= 1")
     key = jax.random.PRNGKey(args.seed)
     rows, t0 = [], time.time()
-    for contacts in contact_sets:
-        run = make_run(contacts, args.episodes, args.steps, args.hold)
+    for contacts, integrator in ((c, i) for c in contact_sets for i in integrators):
+        run = make_run(contacts, args.episodes, args.steps, args.hold, integrator)
         for noise, hold in settings:
             t = time.time()
-            row = {"contacts": contacts, "noise": noise, "hold": hold,
+            row = {"contacts": contacts, "integrator": integrator, "noise": noise, "hold": hold,
                    **summarize(jax.device_get(run(key, noise, hold))), "wall_clock_s": round(time.time() - t, 1)}
             rows.append(row)
-            print(f"[ant_flips] contacts={contacts} noise={noise} hold={hold}: ever flipped "
+            print(f"[ant_flips] contacts={contacts} {integrator} noise={noise} hold={hold}: ever flipped "
                   f"{row['ever_flipped']:.1%}, at the end {row['end_flipped']:.1%}, targets/episode "
                   f"{row['targets_reached_per_episode']:.2f} ({row['wall_clock_s']} s)", flush=True)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

@@ -29,6 +29,8 @@ def test_bad_contacts_and_sizes_are_refused_before_any_run(tmp_path):
     out = str(tmp_path / "f.json")
     with pytest.raises(ConfigError, match="--contacts"):  # the second set misspelt: nothing runs first
         main(["--contacts", "feet,alll", "--out", out])
+    with pytest.raises(ConfigError, match="--integrators"):
+        main(["--integrators", "Euler,rk4", "--out", out])
     with pytest.raises(ConfigError, match=">= 1"):
         main(["--episodes", "0", "--out", out])
     assert not (tmp_path / "f.json").exists()
