@@ -72,6 +72,11 @@ class OfflineConfig:
     """seed of the generated dataset (the same data for every method)."""
     save_dataset: str | None = None
     """write the generated dataset here (D4RL HDF5)."""
+    integrator: str | None = None
+    """the ant's MJX integrator for generated data and for evaluation: 'Euler' (ours) or 'RK4'
+    (D4RL's). Default: the one the --dataset file records (`data generate --integrator`), else
+    Euler; naming another than the file records is an error (a file that records none, e.g.
+    D4RL's own, takes the flag)."""
     primitives: str | None = None
     """saved Primitives dir, or a pretraining run dir with primitives/seed_<i>; default: pretrain."""
     c: int | None = None
@@ -195,6 +200,7 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         raise ConfigError(f"--z-mode must be 'mean' or 'sample', got {out.z_mode!r}")
     if out.z_bound not in ("tanh", "none"):
         raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
+    out = dataclasses.replace(out, integrator=dataset_integrator(out))
     for k in ("time_limit", "eval_reserve"):
         if getattr(out, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
@@ -202,6 +208,26 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         if getattr(out, k) is None or getattr(out, k) < 1:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")
     return out
+
+
+def dataset_integrator(cfg: OfflineConfig) -> str | None:
+    """The ant integrator this run evaluates with (None = Euler, our default): --integrator, or
+    the one its --dataset records. ConfigError when the two disagree (a policy evaluated on other
+    physics than its data were collected with)."""
+    from opal_jax.data.loaders import read_metadata
+    from opal_jax.envs.registry import check_integrator
+
+    asked = check_integrator(cfg.env, cfg.integrator)
+    if not cfg.dataset:
+        return asked
+    said = read_metadata(cfg.dataset).get("integrator")
+    if said is None:  # a file that does not say (D4RL's own, Minari, older files): the flag decides
+        return asked
+    recorded = check_integrator(cfg.env, str(said))
+    if cfg.integrator is not None and asked != recorded:
+        raise ConfigError(f"--integrator {cfg.integrator}: {cfg.dataset} was collected with {said}; "
+                          "evaluate with the physics of the data (drop --integrator)")
+    return recorded
 
 
 def is_hierarchical(method: str) -> bool:
@@ -246,7 +272,8 @@ def load_or_generate(cfg: OfflineConfig):
     from opal_jax.envs.datagen import collect
 
     t0 = time.time()
-    ds, meta = collect(cfg.env, int(cfg.num_transitions), cfg.data_seed, progress=cfg.progress)
+    ds, meta = collect(cfg.env, int(cfg.num_transitions), cfg.data_seed, progress=cfg.progress,
+                       integrator=cfg.integrator)
     meta["generate_s"] = time.time() - t0
     if cfg.save_dataset:
         from opal_jax.data.writers import write_d4rl
@@ -511,17 +538,17 @@ def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
     params_stacked = actor params (flat) or HierarchicalParams(task, primitive) (cql_opal)."""
     from opal_jax.envs.registry import parse_name
 
-    return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config)
+    return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config, cfg.integrator)
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env_name: str, episodes: int, act, prim_config):
+def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None):
     """`make_evaluator`, memoised on (env, episodes, act, primitive config): `act` comes from
     `_learner_fns`, so the same setting gets the same jitted evaluator back."""
     from opal_jax.envs import eval as ev
     from opal_jax.envs.registry import make_env
 
-    env = make_env(env_name)
+    env = make_env(env_name, integrator=integrator)
     E = episodes
     if prim_config is not None:
         from opal_jax.agents import opal

@@ -21,6 +21,8 @@
 # PRIMITIVES=DIR instead of PRETRAIN hands saved primitives (one set, a primitives/seed_<i> folder
 # carried in, e.g. under .whl/) to cql_opal as they are: no pretraining, so two calls' arms
 # share one set.
+# INTEGRATOR=RK4 collects and evaluates with D4RL's integrator instead of ours (Euler): data in
+# data/<env>-RK4.hdf5, run dirs under runs/gpu/<env>-RK4, and every PLAN item needs a TAG.
 # Run from the repo root on the device machine (the `run`
 # tool, carry=[".whl"]).
 set -u
@@ -30,16 +32,19 @@ OUT=${OUT:-runs/gpu/out}
 for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before any device time goes
   m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
     || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
+  [ -z "${INTEGRATOR:-}" ] || [ "${m#*=}" != "$m" ] \
+    || { echo "offline_antmaze.sh: with INTEGRATOR=$INTEGRATOR give every item a tag (e.g. cql_opal_rk4=cql_opal:300): '$m' would share its results file with the Euler runs"; exit 2; }
 done
 if [ -n "${PRIMITIVES:-}" ]; then  # also before any device time goes
   [ -z "${PRETRAIN:-}" ] || { echo "offline_antmaze.sh: set PRETRAIN or PRIMITIVES, not both"; exit 2; }
   [ -f "$PRIMITIVES/config.json" ] || { echo "offline_antmaze.sh: PRIMITIVES=$PRIMITIVES has no config.json"; exit 2; }
 fi
 . experiments/gpu/setup.sh
-DATA=data/$ENV.hdf5
+DATA=$(data_file "$ENV")
 ensure_data "$ENV"
 echo "data ready after $(since) s"
-OPAL_DIR=runs/gpu/$ENV/opal; PRIM_ARGS=""
+RUNS=runs/gpu/$ENV${INTEGRATOR:+-$INTEGRATOR}  # other physics, other data: their own run dirs
+OPAL_DIR=$RUNS/opal; PRIM_ARGS=""
 if [ -n "${PRIMITIVES:-}" ]; then
   PRIM_ARGS="--primitives $PRIMITIVES"
 elif [ -n "${PRETRAIN:-}" ]; then
@@ -47,8 +52,8 @@ elif [ -n "${PRETRAIN:-}" ]; then
   [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds "$PSEEDS" --paper \
     --batch-size 256 ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
     --eval-every 10000 --checkpoint-every ${PRETRAIN_CKPT:-25000} --no-plots --no-progress --run-dir "$OPAL_DIR" \
-    > "runs/gpu/logs/${ENV}_pretrain.log" 2>&1
-  tail -5 "runs/gpu/logs/${ENV}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4
+    > "runs/gpu/logs/${RUNS##*/}_pretrain.log" 2>&1
+  tail -5 "runs/gpu/logs/${RUNS##*/}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4
   PRIM_ARGS="--primitives $OPAL_DIR"; [ "$PSEEDS" = 0 ] && PRIM_ARGS="--primitives $OPAL_DIR/primitives/seed_0"
   tar czf "$OUT/primitives_seed0.tgz" "$OPAL_DIR/primitives/seed_0" "$OPAL_DIR"/*.csv "$OPAL_DIR"/*.json
 fi
@@ -62,12 +67,12 @@ for mt in $PLAN; do
   case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
   echo "[$(since) s] $tag: offline --method $m $X (limit $t s)"
   timeout $(( t + 60 )) python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 \
-    $P $X --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "runs/gpu/$ENV" \
+    $P $X --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "$RUNS" \
     --no-progress >> "runs/gpu/logs/${ENV}_$tag.log" 2>&1
   grep -E "^\[" "runs/gpu/logs/${ENV}_$tag.log" | tail -3
 done
 tar czf "$OUT/results.tgz" runs/gpu/results runs/gpu/logs
-find runs/gpu/"$ENV" -name "*.csv" -print0 | tar czf "$OUT/csv.tgz" --null -T -
-P=runs/gpu/$ENV/cql_opal/pretrain/primitives/seed_0
+find "$RUNS" -name "*.csv" -print0 | tar czf "$OUT/csv.tgz" --null -T -
+P=$RUNS/cql_opal/pretrain/primitives/seed_0
 [ -d "$P" ] && [ ! -f "$OUT/primitives_seed0.tgz" ] && tar czf "$OUT/primitives_seed0.tgz" "$P"
 echo "call took $(since) s"; ls -la "$OUT"

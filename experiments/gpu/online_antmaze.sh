@@ -17,9 +17,10 @@ set -u
 PRIM=${1:?primitives dir}
 PLAN=${2:-"sac_opal:sparse:230 sac_opal:dense:230"}
 OUT=${OUT:-runs/gpu/out}
+[ -z "${INTEGRATOR:-}" ] || { echo "online_antmaze.sh: online has no --integrator yet (INTEGRATOR=$INTEGRATOR)"; exit 2; }
 mkdir -p runs/gpu/results
 . experiments/gpu/setup.sh
-ENV=antmaze-medium-diverse; DATA=data/$ENV.hdf5
+ENV=antmaze-medium-diverse; DATA=$(data_file "$ENV")
 COMMON="--env antmaze-medium --seeds 0,1,2,3 --evals 5 --eval-episodes 100 --out runs/gpu/results --no-progress"
 for job in $PLAN; do
   IFS=: read -r methods reward t extra <<< "$job"

@@ -19,7 +19,7 @@ STAGES=${2:-"60000:110 130000:130 200000:130"}
 OUT=${OUT:-runs/gpu/out}
 mkdir -p runs/gpu/stages
 . experiments/gpu/setup.sh
-DATA=data/$ENV.hdf5
+DATA=$(data_file "$ENV")
 ensure_data "$ENV"
 echo "data ready after $(since) s"
 RUN_NAME=${RUN_NAME:-opal}; RUN=runs/gpu/$ENV/$RUN_NAME

@@ -20,7 +20,10 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 python3 -c "import mujoco, mujoco.mjx, tyro, tensorboardX" || { echo "setup.sh: a carried wheel is missing (list above)"; exit 1; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
 # ensure_data ENV: data/<ENV>.hdf5, our recipe with seed 0, generated unless it is there (it
-# stays while the machine is warm)
+# stays while the machine is warm). INTEGRATOR=RK4 collects with D4RL's integrator instead, into
+# data/<ENV>-RK4.hdf5 (`data_file ENV` names the file either way).
+data_file() { echo "data/$1${INTEGRATOR:+-$INTEGRATOR}.hdf5"; }
 ensure_data() {
-  [ -f "data/$1.hdf5" ] || python3 -m opal_jax data generate --env "$1" --seed 0 --out "data/$1.hdf5" 2>&1 | tail -3
+  [ -f "$(data_file "$1")" ] || python3 -m opal_jax data generate --env "$1" --seed 0 --out "$(data_file "$1")" \
+    ${INTEGRATOR:+--integrator "$INTEGRATOR"} 2>&1 | tail -3
 }

@@ -172,6 +172,26 @@ def _read_d4rl(path: str) -> dict[str, Any]:
     return out
 
 
+def read_metadata(path: str) -> dict[str, Any]:
+    """The scalar entries (strings, numbers) of a D4RL-layout HDF5 file's `metadata/` group, e.g.
+    {'integrator': 'RK4', 'seed': 0} from `data generate`; {} for a file without one or for
+    another format (a Minari directory, a .npz)."""
+    import h5py
+
+    if not (os.path.isfile(path) and h5py.is_hdf5(path)):
+        return {}
+    out: dict[str, Any] = {}
+    with _open_h5(path) as f:
+        meta = f.get("metadata")
+        if not isinstance(meta, h5py.Group):
+            return {}
+        for k, v in meta.items():
+            if isinstance(v, h5py.Dataset) and v.shape == ():
+                x = v[()]
+                out[k] = x.decode() if isinstance(x, bytes) else x.item() if hasattr(x, "item") else x
+    return out
+
+
 def _read_h5_group(group, n: int, source: str, prefix: str,
                    extra_row: bool = False) -> dict[str, np.ndarray]:
     """Numeric datasets of an HDF5 group (recursively, names joined with '/') with n rows (or

@@ -14,6 +14,8 @@ Recipe (D4RL's `generate_ant_maze_datasets.py`, SPEC §5):
   same, so a terminal ends the episode for learners while the next row continues the trajectory.
 - `infos/qpos`, `infos/qvel` are the physics state at `observations[t]`; `next_observations` is
   stored too, so the last step of every episode has its successor.
+- AntMaze files record the ant's MJX integrator (`--integrator Euler|RK4`) as
+  `metadata/integrator`; `offline` evaluates with the one its dataset records.
 
 "play" (`<robot>-<maze>-play`): the same, except that starts and commanded goals are drawn
 from a fixed list of cells (`Maze.play_cells`: the dead ends and junctions, the reset cell
@@ -39,7 +41,7 @@ from flax import struct
 
 from opal_jax.envs import maps
 from opal_jax.envs.planner import get_planner
-from opal_jax.envs.registry import make_controller, make_env, parse_name
+from opal_jax.envs.registry import check_integrator, make_controller, make_env, parse_name
 from opal_jax.errors import ConfigError
 
 
@@ -64,6 +66,9 @@ class CollectConfig:
     """env steps per jitted lax.scan call (one progress-bar tick)."""
     terminals: Literal["goal", "none"] = "goal"
     """'goal': terminal where the reward is 1 (SPEC); 'none': no terminals."""
+    integrator: Literal["Euler", "RK4"] = "Euler"
+    """the ant's MJX integrator: Euler (ours, ~4x cheaper per step) or RK4 (D4RL's). Recorded in
+    the file's metadata; `offline` evaluates with the integrator its dataset records."""
     out: str | None = None
     """output file (default data/<dataset name>.hdf5); a .png picture is written beside it."""
     plot: bool = True
@@ -121,7 +126,7 @@ def _chunk_fn(env, planner, controller, controller_params, eval_goal, cfg: Colle
 
 def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=None, controller_params=None,
             action_noise: float = 0.2, episode_length: int = 1000, num_envs: int = 1000, chunk: int = 100,
-            terminals: Literal["goal", "none"] = "goal", progress: bool = True):
+            terminals: Literal["goal", "none"] = "goal", progress: bool = True, integrator: str | None = None):
     """Collect a diverse (or play, by the name's protocol) dataset -> (Dataset, metadata dict).
     See the module docstring."""
     from opal_jax.data import Dataset
@@ -134,7 +139,9 @@ def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=No
         raise ConfigError(f"episode_length={episode_length}, chunk={chunk}, num_envs={num_envs} must be >= 1")
     chunk = math.gcd(chunk, episode_length)  # whole chunks per episode
     spec = parse_name(env_name)
-    env = make_env(spec.env_name, terminate_on_success=False, start="random", reward_type="sparse")
+    integrator = check_integrator(spec.env_name, integrator)
+    env = make_env(spec.env_name, terminate_on_success=False, start="random", reward_type="sparse",
+                   integrator=integrator)
     if controller is None:
         controller, controller_params = make_controller(spec.env_name)
     planner = get_planner(spec.maze)
@@ -186,6 +193,8 @@ def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=No
                 "eval_goal": np.asarray(eval_goal, np.float32), "action_noise": float(action_noise),
                 "episode_length": int(episode_length), "terminals": terminals,
                 "controller": type(controller).__name__, "generated_by": "opal_jax.envs.datagen"}
+    if spec.robot == "antmaze":
+        metadata["integrator"] = integrator or "Euler"
     return ds, metadata
 
 
@@ -205,7 +214,7 @@ def main(argv: list[str]) -> int:
     t0 = time.time()
     ds, meta = collect(cfg.env, cfg.num_transitions, cfg.seed, action_noise=cfg.action_noise,
                        episode_length=cfg.episode_length, num_envs=cfg.num_envs, chunk=cfg.chunk,
-                       terminals=cfg.terminals)
+                       terminals=cfg.terminals, integrator=cfg.integrator)
     seconds = time.time() - t0
     meta["collect_seconds"] = float(seconds)
     meta["device"] = str(jax.devices()[0].platform)

@@ -61,11 +61,35 @@ def env_names() -> list[str]:
     return [f"{r}-{m}" for r in ROBOTS for m in maps.LAYOUTS]
 
 
-def make_env(name: str, **kwargs):
+INTEGRATORS = ("Euler", "RK4")
+
+
+def check_integrator(name: str, integrator: str | None) -> str | None:
+    """The ant's MJX integrator for env `name`, normalised: None for our default (Euler, or any
+    PointMaze), 'RK4' for D4RL's. Raises ConfigError for another name, or RK4 for a PointMaze."""
+    if integrator is None:
+        return None
+    if integrator not in INTEGRATORS:
+        raise ConfigError(f"integrator {integrator!r}: choose one of {INTEGRATORS}")
+    if parse_name(name).robot != "antmaze":
+        if integrator != "Euler":
+            raise ConfigError(f"integrator {integrator!r} is an AntMaze setting; {name} is not an ant")
+        return None
+    return None if integrator == "Euler" else integrator
+
+
+def make_env(name: str, *, integrator: str | None = None, **kwargs):
     """Build an env by name. kwargs go to the env class: `reward_type='sparse'|'dense'`,
-    `terminate_on_success=True`, `start='reset'|'random'` (+ robot-specific ones)."""
+    `terminate_on_success=True`, `start='reset'|'random'` (+ robot-specific ones).
+    `integrator` ('Euler', the default, or 'RK4' as D4RL's ant) builds the ant with that MJX
+    integrator (`antmaze.PhysicsConfig`); a PointMaze takes only Euler."""
     spec = parse_name(name)
     module, cls = _ENV_CLASSES[spec.robot]
+    integrator = check_integrator(name, integrator)
+    if integrator is not None:
+        from opal_jax.envs.antmaze import PhysicsConfig
+
+        kwargs["physics"] = PhysicsConfig(integrator=integrator)
     return getattr(importlib.import_module(module), cls)(spec.maze, **kwargs)
 
 

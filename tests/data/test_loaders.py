@@ -83,6 +83,21 @@ def test_d4rl_without_timeouts_uses_next_obs_and_xy_jumps(tmp_path):
     np.testing.assert_array_equal(ds.episode_ends, [8, 15])
 
 
+def test_read_metadata_gives_the_scalar_entries_of_a_d4rl_file(tmp_path, arrays):
+    from opal_jax.data.loaders import read_metadata
+
+    ds = Dataset.from_arrays(**arrays, action_low=-1.0, action_high=1.0, source="mem")
+    path = write_d4rl(ds, str(tmp_path / "gen.hdf5"), metadata={"integrator": "RK4", "seed": 3,
+                                                                 "eval_goal": np.array([1.0, 2.0])})
+    meta = read_metadata(path)
+    assert meta["integrator"] == "RK4" and meta["seed"] == 3
+    assert "eval_goal" not in meta and "action_low" not in meta  # arrays are not scalar entries
+    assert read_metadata(write_d4rl_file(str(tmp_path / "other.hdf5"), arrays)) == {"algorithm": "test-policy"}
+    assert read_metadata(write_d4rl_file(str(tmp_path / "bare.hdf5"), arrays, metadata=False)) == {}
+    np.savez(tmp_path / "x.npz", **arrays)
+    assert read_metadata(str(tmp_path / "x.npz")) == {} and read_metadata(str(tmp_path / "missing.hdf5")) == {}
+
+
 def test_write_d4rl_round_trip_and_layout(tmp_path, arrays):
     infos = infos_for(20)
     infos["step"] = np.arange(20, dtype=np.int64)

@@ -36,6 +36,16 @@ def test_file_is_d4rl_layout_and_loads(generated):
     assert generated.with_suffix(".png").stat().st_size > 10_000
 
 
+def test_only_ant_files_record_an_integrator_and_a_pointmaze_refuses_rk4(generated):
+    from opal_jax.data.loaders import read_metadata
+    from opal_jax.errors import ConfigError
+
+    meta = read_metadata(str(generated))
+    assert meta["seed"] == 3 and "integrator" not in meta  # the ball has no integrator choice
+    with pytest.raises(ConfigError, match="not an ant"):
+        datagen.collect("pointmaze-umaze-diverse", 10, integrator="RK4")
+
+
 def test_time_outs_every_1000_steps(generated):
     with h5py.File(generated, "r") as f:
         timeouts, terminals = f["timeouts"][:], f["terminals"][:]

@@ -35,6 +35,29 @@ def test_bad_flags_raise_config_error(argv):
         offline.resolve(offline.parse_args(argv))
 
 
+def test_integrator_comes_from_the_dataset_and_a_mismatch_is_refused(tmp_path):
+    from opal_jax.data.dataset import Dataset
+    from opal_jax.data.writers import write_d4rl
+
+    rng = np.random.default_rng(0)
+    ds = Dataset.from_arrays(rng.normal(size=(30, 29)).astype(np.float32), rng.uniform(-1, 1, (30, 8)),
+                             np.zeros(30), np.zeros(30, bool), np.arange(30) % 10 == 9, source="mem")
+    rk4, bare = str(tmp_path / "rk4.hdf5"), str(tmp_path / "bare.hdf5")
+    write_d4rl(ds, rk4, metadata={"integrator": "RK4"})
+    write_d4rl(ds, bare)
+    ant = ["--env", "antmaze-umaze-diverse", "--method", "bc"]
+    res = lambda *a: offline.resolve(offline.parse_args([*ant, *a]))
+    assert res().integrator is None and res("--integrator", "Euler").integrator is None  # ours: Euler
+    assert res("--dataset", rk4).integrator == "RK4"  # evaluated with the physics of the data
+    assert res("--dataset", rk4, "--integrator", "RK4").integrator == "RK4"
+    assert res("--dataset", bare, "--integrator", "RK4").integrator == "RK4"  # the file does not say
+    assert res("--dataset", bare).integrator is None
+    with pytest.raises(ConfigError, match="collected with RK4"):
+        res("--dataset", rk4, "--integrator", "Euler")
+    with pytest.raises(ConfigError, match="not an ant"):
+        offline.resolve(offline.parse_args(["--method", "bc", "--integrator", "RK4"]))  # PointMaze
+
+
 def test_main_reports_bad_flags_with_exit_code_2(capsys):
     from opal_jax.cli import main as cli
 
