@@ -182,9 +182,10 @@ def _json_default(x):
 
 
 def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed: int = 0,
-                     progress: bool = True):
+                     progress: bool = True, integrator: str | None = None):
     """The undirected dataset: `path` (default data/<env>-diverse.hdf5) if it exists, else, with
-    `num_transitions > 0`, collected here by `envs/datagen.py` (and written to `path` if given)."""
+    `num_transitions > 0`, collected here by `envs/datagen.py` with the ant's `integrator` (and
+    written to `path` if given)."""
     from opal_jax.data import load_dataset
 
     default = os.path.join("data", f"{dataset_env_name(env)}.hdf5")
@@ -194,7 +195,8 @@ def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed:
         from opal_jax.envs.datagen import collect
 
         print(f"[data] collecting {num_transitions} transitions of {dataset_env_name(env)} (seed {seed})")
-        ds, meta = collect(dataset_env_name(env), int(num_transitions), seed, progress=progress)
+        ds, meta = collect(dataset_env_name(env), int(num_transitions), seed, progress=progress,
+                           integrator=integrator)
         if path:
             from opal_jax.data import write_d4rl
 
@@ -414,6 +416,22 @@ class DataAndPrimitivesConfig:
     """Encoder GRU layers (pre-training only)."""
     opal_steps: int = 20_000
     """OPAL updates when pre-training here."""
+    integrator: str | None = None
+    """The ant's MJX integrator, 'Euler' (ours) or 'RK4' (D4RL's), for every rollout here (demos,
+    evaluation, online training) and for data collected here. Default: the one the dataset file
+    records (`data generate --integrator`), else Euler; naming another is an error."""
+
+    def dataset_path(self, env: str) -> str:
+        """--dataset, or its default data/<env>-diverse.hdf5."""
+        return self.dataset or os.path.join("data", f"{dataset_env_name(env)}.hdf5")
+
+    def physics(self, env: str) -> str | None:
+        """The integrator this run uses (None = Euler): `registry.resolve_integrator` of --integrator
+        and the dataset file, if there is one yet."""
+        from opal_jax.envs.registry import resolve_integrator
+
+        path = self.dataset_path(env)
+        return resolve_integrator(env, self.integrator, path if os.path.exists(path) else None)
 
     def primitive_settings(self, env_id: str) -> PrimitiveSettings:
         """`--primitives` (default runs/<env_id>/primitives) and the pre-training sizes."""
@@ -587,7 +605,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                 written[m] = path
         if not methods:
             return written
-    env = cached_env(spec.env_name)
+    integrator = cfg.physics(cfg.env)
+    env = cached_env(spec.env_name, integrator=integrator)
     t_start = time.time()
 
     controller, cparams = make_controller(spec.env_name)
@@ -603,7 +622,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     def dataset():
         if "ds" not in dataset_cache:
             dataset_cache["ds"] = load_dataset_for(cfg.env, cfg.dataset, cfg.num_transitions, cfg.data_seed,
-                                                   cfg.progress)
+                                                   cfg.progress, integrator)
         return dataset_cache["ds"]
 
     def evaluate_all(tag, policy_of, stacked_params, init_carry=None):
@@ -631,7 +650,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
 
     common = {"env": env_id, "seeds": seeds, "eval_episodes": cfg.eval_episodes,
               "command": "python -m opal_jax imitation " + " ".join(shlex.quote(a) for a in (argv or [])), "num_demos": cfg.num_demos, "demo_lengths": lengths,
-              "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name()}
+              "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name(),
+              "integrator": integrator or ("Euler" if spec.robot == "antmaze" else None)}
     demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
     x_noise = (jnp.asarray(cfg.obs_noise * demo_ds.observations.std(axis=0), jnp.float32)
                if cfg.obs_noise > 0 else None)

@@ -211,23 +211,11 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
 
 
 def dataset_integrator(cfg: OfflineConfig) -> str | None:
-    """The ant integrator this run evaluates with (None = Euler, our default): --integrator, or
-    the one its --dataset records. ConfigError when the two disagree (a policy evaluated on other
-    physics than its data were collected with)."""
-    from opal_jax.data.loaders import read_metadata
-    from opal_jax.envs.registry import check_integrator
+    """The ant integrator this run generates data and evaluates with (None = Euler, our
+    default): --integrator, or the one its --dataset records (`registry.resolve_integrator`)."""
+    from opal_jax.envs.registry import resolve_integrator
 
-    asked = check_integrator(cfg.env, cfg.integrator)
-    if not cfg.dataset:
-        return asked
-    said = read_metadata(cfg.dataset).get("integrator")
-    if said is None:  # a file that does not say (D4RL's own, Minari, older files): the flag decides
-        return asked
-    recorded = check_integrator(cfg.env, str(said))
-    if cfg.integrator is not None and asked != recorded:
-        raise ConfigError(f"--integrator {cfg.integrator}: {cfg.dataset} was collected with {said}; "
-                          "evaluate with the physics of the data (drop --integrator)")
-    return recorded
+    return resolve_integrator(cfg.env, cfg.integrator, cfg.dataset)
 
 
 def is_hierarchical(method: str) -> bool:

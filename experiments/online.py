@@ -155,7 +155,8 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
     from opal_jax.envs.registry import parse_name
 
     env_name = parse_name(cfg.env).env_name
-    base = cached_env(env_name, reward_type=cfg.reward)
+    integrator = cfg.physics(cfg.env)
+    base = cached_env(env_name, reward_type=cfg.reward, integrator=integrator)
     hp = sac.SACHParams(actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr, init_alpha=cfg.init_alpha,
                         kl_weight=cfg.kl_weight if method == "sac_opal" else 0.0, reward_scale=cfg.reward_scale)
     latent = method == "sac_opal"
@@ -163,14 +164,15 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
                             squash=not latent, actor_hidden=tuple(cfg.actor_hidden),
                             critic_hidden=tuple(cfg.critic_hidden), batch_size=cfg.batch_size)
     fns = _online_fns(env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg), hp,
-                      (prim.c, prim.latent_dim) if latent else None)
+                      (prim.c, prim.latent_dim) if latent else None, integrator)
     steps_per_transition = prim.c if latent else 1
     iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
     return (*fns, prim if latent else None, sac_cfg, iterations)
 
 
 @functools.lru_cache(maxsize=8)
-def _online_fns(env_name: str, reward: str, method: str, sac_cfg, online_cfg, hp, latent: tuple[int, int] | None):
+def _online_fns(env_name: str, reward: str, method: str, sac_cfg, online_cfg, hp, latent: tuple[int, int] | None,
+                integrator: str | None = None):
     """sac.make_online_fns for one setting, memoised: the same setting gets the same function
     objects back within a process, so train/loop's memoised jit reuses their compilation (a
     resume, the same experiment called again). `latent` = (c, dim z) for SAC+OPAL; the frozen
@@ -180,7 +182,7 @@ def _online_fns(env_name: str, reward: str, method: str, sac_cfg, online_cfg, hp
     from opal_jax.envs.core import EpisodeWrapper
     from opal_jax.envs.hierarchical import LatentActionWrapper
 
-    base = cached_env(env_name, reward_type=reward)
+    base = cached_env(env_name, reward_type=reward, integrator=integrator)
     episodic = EpisodeWrapper(base, base.horizon)
     if latent is None:
         return sac.make_online_fns(episodic, sac_cfg, online_cfg, hparams=hp, warmup_with_actor=(method == "sac_bc"))
@@ -315,7 +317,7 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
 
     t0 = time.time()
     init_fn, step_fn, data, sac_cfg, iterations = build(cfg, method, prim)
-    eval_env = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward)
+    eval_env = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward, integrator=cfg.physics(cfg.env))
     run_dir, resuming = prepare_run_dir(cfg, method, seeds)
     state = None
     if method == "sac_bc" and not resuming:  # a resumed run restores its actor from the checkpoint
@@ -440,7 +442,8 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
 
     def dataset():
         if "ds" not in cache:
-            cache["ds"] = load_dataset_for(cfg.env, cfg.dataset, cfg.num_transitions, cfg.data_seed, cfg.progress)
+            cache["ds"] = load_dataset_for(cfg.env, cfg.dataset, cfg.num_transitions, cfg.data_seed, cfg.progress,
+                                           cfg.physics(cfg.env))
         return cache["ds"]
 
     written, results = {}, {}
@@ -458,6 +461,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
     for method in methods:
         r = run_method(cfg, method, seeds, prim, dataset)
         r.update(env=env_id, config=dataclasses.asdict(cfg), device=device_name(),
+                 integrator=cfg.physics(cfg.env) or ("Euler" if env_id.startswith("antmaze") else None),
                  command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
         results[method] = r
         name = cfg.result_name(method)

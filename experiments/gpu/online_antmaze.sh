@@ -17,11 +17,16 @@ set -u
 PRIM=${1:?primitives dir}
 PLAN=${2:-"sac_opal:sparse:230 sac_opal:dense:230"}
 OUT=${OUT:-runs/gpu/out}
-[ -z "${INTEGRATOR:-}" ] || { echo "online_antmaze.sh: online has no --integrator yet (INTEGRATOR=$INTEGRATOR)"; exit 2; }
+for job in $PLAN; do  # before any device time goes
+  [ -z "${INTEGRATOR:-}" ] || [[ $job == *--tag,* ]] \
+    || { echo "online_antmaze.sh: with INTEGRATOR=$INTEGRATOR give '$job' a --tag (4th field): its results would share a file with the Euler runs"; exit 2; }
+done
 mkdir -p runs/gpu/results
 . experiments/gpu/setup.sh
 ENV=antmaze-medium-diverse; DATA=$(data_file "$ENV")
-COMMON="--env antmaze-medium --seeds 0,1,2,3 --evals 5 --eval-episodes 100 --out runs/gpu/results --no-progress"
+# INTEGRATOR=RK4: D4RL's integrator (data/<env>-RK4.hdf5 and every rollout); each job needs a --tag
+COMMON="--env antmaze-medium --seeds 0,1,2,3 --evals 5 --eval-episodes 100 --out runs/gpu/results --no-progress
+  --dataset $DATA ${INTEGRATOR:+--integrator $INTEGRATOR}"
 for job in $PLAN; do
   IFS=: read -r methods reward t extra <<< "$job"
   extra=${extra//,/ }; tag=$(sed -n 's/.*--tag \([^ ]*\).*/_\1/p' <<< "$extra")

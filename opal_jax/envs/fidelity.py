@@ -269,18 +269,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.replay_episodes < 0:
         raise ConfigError(f"--replay-episodes {args.replay_episodes} must be >= 0")
     from opal_jax.data.loaders import load_dataset
-    from opal_jax.envs.registry import make_env
+    from opal_jax.envs.registry import make_env, resolve_integrator
 
     prim = P.Primitives.load(args.primitives)
-    env = make_env(args.env, terminate_on_success=False)
+    # the physics the dataset was collected with: the re-plays compare with its recorded states
+    integrator = resolve_integrator(args.env, None, args.dataset)
+    env = make_env(args.env, terminate_on_success=False, integrator=integrator)
     dataset = load_dataset(args.dataset)
     summary = check(prim, dataset, env, args.num_windows, args.val_fraction, args.split_seed)
     if args.replay_episodes:
         summary.update(replay_episodes(prim, env, dataset, args.replay_episodes, args.replay_steps,
                                        args.val_fraction, args.split_seed))
     if args.prior_episodes:
-        summary.update(prior_episodes(prim, make_env(args.env), args.prior_episodes))
-    summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env)
+        summary.update(prior_episodes(prim, make_env(args.env, integrator=integrator), args.prior_episodes))
+    summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env,
+                   integrator=integrator or "Euler" if "antmaze" in args.env else None)
     text = json.dumps(summary, indent=1)
     print(text)
     if args.out:

@@ -78,6 +78,26 @@ def check_integrator(name: str, integrator: str | None) -> str | None:
     return None if integrator == "Euler" else integrator
 
 
+def resolve_integrator(name: str, integrator: str | None, dataset: str | None) -> str | None:
+    """The ant integrator a run on env `name` uses (None = Euler, our default): `integrator` (a
+    flag), or the one the `dataset` file records (`data generate` writes `metadata/integrator`),
+    so a policy is evaluated on the physics its data were collected with. Raises ConfigError when
+    the two disagree; a file that records none (D4RL's own, Minari, older files) takes the flag."""
+    asked = check_integrator(name, integrator)
+    if not dataset:
+        return asked
+    from opal_jax.data.loaders import read_metadata
+
+    said = read_metadata(dataset).get("integrator")
+    if said is None:
+        return asked
+    recorded = check_integrator(name, str(said))
+    if integrator is not None and asked != recorded:
+        raise ConfigError(f"--integrator {integrator}: {dataset} was collected with {said}; "
+                          "use the physics of the data (drop --integrator)")
+    return recorded
+
+
 def make_env(name: str, *, integrator: str | None = None, **kwargs):
     """Build an env by name. kwargs go to the env class: `reward_type='sparse'|'dense'`,
     `terminate_on_success=True`, `start='reset'|'random'` (+ robot-specific ones).

@@ -202,3 +202,22 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
         assert len(res["final_success_sampled"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success_sampled"])
         assert res["final_success_sampled_mean"] == pytest.approx(np.mean(res["final_success_sampled"]))
         assert (out / "pointmaze-umaze-diverse" / f"il_{method}_tiny_sampled_heatmap.png").stat().st_size > 0
+
+
+def test_rollouts_use_the_integrator_the_dataset_records(tmp_path):
+    """imitation and online share DataAndPrimitivesConfig.physics: the flag, or the dataset's."""
+    from experiments.online import OnlineExpConfig
+    from opal_jax.data.writers import write_d4rl
+
+    rng = np.random.default_rng(0)
+    ds = Dataset.from_arrays(rng.normal(size=(20, 29)).astype(np.float32), rng.uniform(-1, 1, (20, 8)),
+                             np.zeros(20), np.zeros(20, bool), np.arange(20) % 10 == 9, source="mem")
+    rk4 = write_d4rl(ds, str(tmp_path / "rk4.hdf5"), metadata={"integrator": "RK4"})
+    env = "antmaze-umaze-diverse"
+    for cls in (imitation.ImitationConfig, OnlineExpConfig):
+        assert cls(env=env, dataset=rk4).physics(env) == "RK4"
+        assert cls(env=env, dataset=str(tmp_path / "not-yet.hdf5")).physics(env) is None  # Euler
+        assert cls(env=env, dataset=str(tmp_path / "not-yet.hdf5"), integrator="RK4").physics(env) == "RK4"
+        with pytest.raises(ConfigError, match="collected with RK4"):
+            cls(env=env, dataset=rk4, integrator="Euler").physics(env)
+    assert imitation.cached_env("antmaze-umaze", integrator="RK4").physics.integrator == "RK4"
