@@ -764,7 +764,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "reward_shaping": f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" if cfg.method != "bc" else None,
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
         "wall_clock_s": wall, "timings": timings, "device": device_name(),
-        "data": data_meta, "eval_episodes": int(cfg.eval_episodes), "plots": [curve_png, heat_png],
+        "data": data_meta, "integrator": cfg.integrator or ("Euler" if spec.robot == "antmaze" else None),
+        "eval_episodes": int(cfg.eval_episodes), "plots": [curve_png, heat_png],
         "run_dir": run_dir, "date": utc_now(),
         **extra,
     }

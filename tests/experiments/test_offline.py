@@ -126,6 +126,7 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     bc = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
     assert bc["method"] == "bc" and len(bc["final_success"]) == 2
     assert bc["critic_check"] is None  # BC has no critic
+    assert bc["integrator"] is None and bc["config"]["integrator"] is None  # the ball has no integrator choice
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
 
