@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="results/ant-arena/flip_contacts.json")
     args = p.parse_args(argv)
     from opal_jax.envs.antmaze import CONTACTS
+    from opal_jax.envs.registry import INTEGRATORS
     from opal_jax.errors import ConfigError
 
     settings = parse_settings(args.settings)
@@ -130,8 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     if not set(contact_sets) <= set(CONTACTS):  # checked before the first (long) run, not after it
         raise ConfigError(f"--contacts: each of {CONTACTS}, got {args.contacts!r}")
     integrators = args.integrators.split(",")
-    if not set(integrators) <= {"Euler", "RK4"}:
-        raise ConfigError(f"--integrators: each of ('Euler', 'RK4'), got {args.integrators!r}")
+    if not set(integrators) <= set(INTEGRATORS):
+        raise ConfigError(f"--integrators: each of {INTEGRATORS}, got {args.integrators!r}")
     if min(args.episodes, args.steps, args.hold) < 1:
         raise ConfigError("--episodes, --steps and --hold must be >= 1")
     key = jax.random.PRNGKey(args.seed)

@@ -39,6 +39,7 @@ from flax import struct
 
 from opal_jax.agents import bc
 from opal_jax.envs.plots import plot_visitation
+from opal_jax.envs.registry import integrator_label
 from opal_jax.errors import ConfigError
 from opal_jax.train.logging import utc_now
 
@@ -181,6 +182,11 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
+def default_dataset_path(env: str) -> str:
+    """Where `imitation` and `online` look for the undirected data: data/<env>-diverse.hdf5."""
+    return os.path.join("data", f"{dataset_env_name(env)}.hdf5")
+
+
 def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed: int = 0,
                      progress: bool = True, integrator: str | None = None):
     """The undirected dataset: `path` (default data/<env>-diverse.hdf5) if it exists, else, with
@@ -188,7 +194,7 @@ def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed:
     written to `path` if given)."""
     from opal_jax.data import load_dataset
 
-    default = os.path.join("data", f"{dataset_env_name(env)}.hdf5")
+    default = default_dataset_path(env)
     if os.path.exists(path or default):
         return load_dataset(path or default)
     if num_transitions > 0:
@@ -421,16 +427,12 @@ class DataAndPrimitivesConfig:
     evaluation, online training) and for data collected here. Default: the one the dataset file
     records (`data generate --integrator`), else Euler; naming another is an error."""
 
-    def dataset_path(self, env: str) -> str:
-        """--dataset, or its default data/<env>-diverse.hdf5."""
-        return self.dataset or os.path.join("data", f"{dataset_env_name(env)}.hdf5")
-
     def physics(self, env: str) -> str | None:
         """The integrator this run uses (None = Euler): `registry.resolve_integrator` of --integrator
-        and the dataset file, if there is one yet."""
+        and the dataset file (--dataset or its default), if there is one yet."""
         from opal_jax.envs.registry import resolve_integrator
 
-        path = self.dataset_path(env)
+        path = self.dataset or default_dataset_path(env)
         return resolve_integrator(env, self.integrator, path if os.path.exists(path) else None)
 
     def primitive_settings(self, env_id: str) -> PrimitiveSettings:
@@ -651,7 +653,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     common = {"env": env_id, "seeds": seeds, "eval_episodes": cfg.eval_episodes,
               "command": "python -m opal_jax imitation " + " ".join(shlex.quote(a) for a in (argv or [])), "num_demos": cfg.num_demos, "demo_lengths": lengths,
               "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name(),
-              "integrator": integrator or ("Euler" if spec.robot == "antmaze" else None)}
+              "integrator": integrator_label(cfg.env, integrator)}
     demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
     x_noise = (jnp.asarray(cfg.obs_noise * demo_ds.observations.std(axis=0), jnp.float32)
                if cfg.obs_noise > 0 else None)

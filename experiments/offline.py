@@ -48,6 +48,7 @@ from flax import struct
 from experiments.configs.offline import METHODS, preset
 from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs.plots import plot_visitation
+from opal_jax.envs.registry import integrator_label, resolve_integrator
 from opal_jax.errors import ConfigError
 from opal_jax.train.logging import utc_now
 from opal_jax.train.sharding import shard_batch
@@ -200,7 +201,8 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         raise ConfigError(f"--z-mode must be 'mean' or 'sample', got {out.z_mode!r}")
     if out.z_bound not in ("tanh", "none"):
         raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
-    out = dataclasses.replace(out, integrator=dataset_integrator(out))
+    # the ant integrator for generated data and evaluation (None = Euler): the flag or the dataset's
+    out = dataclasses.replace(out, integrator=resolve_integrator(out.env, out.integrator, out.dataset))
     for k in ("time_limit", "eval_reserve"):
         if getattr(out, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
@@ -208,14 +210,6 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         if getattr(out, k) is None or getattr(out, k) < 1:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")
     return out
-
-
-def dataset_integrator(cfg: OfflineConfig) -> str | None:
-    """The ant integrator this run generates data and evaluates with (None = Euler, our
-    default): --integrator, or the one its --dataset records (`registry.resolve_integrator`)."""
-    from opal_jax.envs.registry import resolve_integrator
-
-    return resolve_integrator(cfg.env, cfg.integrator, cfg.dataset)
 
 
 def is_hierarchical(method: str) -> bool:
@@ -764,7 +758,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "reward_shaping": f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" if cfg.method != "bc" else None,
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
         "wall_clock_s": wall, "timings": timings, "device": device_name(),
-        "data": data_meta, "integrator": cfg.integrator or ("Euler" if spec.robot == "antmaze" else None),
+        "data": data_meta, "integrator": integrator_label(cfg.env, cfg.integrator),
         "eval_episodes": int(cfg.eval_episodes), "plots": [curve_png, heat_png],
         "run_dir": run_dir, "date": utc_now(),
         **extra,

@@ -47,6 +47,7 @@ from experiments.imitation import (
     result_path,
     write_results,
 )
+from opal_jax.envs.registry import integrator_label
 from opal_jax.errors import ConfigError
 from opal_jax.train.logging import utc_now
 
@@ -461,7 +462,7 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
     for method in methods:
         r = run_method(cfg, method, seeds, prim, dataset)
         r.update(env=env_id, config=dataclasses.asdict(cfg), device=device_name(),
-                 integrator=cfg.physics(cfg.env) or ("Euler" if env_id.startswith("antmaze") else None),
+                 integrator=integrator_label(cfg.env, cfg.physics(cfg.env)),
                  command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
         results[method] = r
         name = cfg.result_name(method)

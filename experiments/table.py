@@ -34,6 +34,7 @@ from opal_jax.train.logging import write_text
 OFFLINE_COLUMNS = [("bc", "BC"), ("iql", "IQL"), ("cql", "CQL"), ("cql_opal", "CQL+OPAL"),
                    ("cql_opal_c1", "CQL+OPAL (c=1)"), ("cql_opal_z4", "CQL+OPAL (dim z=4)"),
                    ("cql_opal_z16", "CQL+OPAL (dim z=16)")]
+OFFLINE_KEYS = frozenset(k for k, _ in OFFLINE_COLUMNS)
 PAPER = {  # Table 1 (success %, 4 seeds), Table 5 ablations
     "antmaze-medium-diverse": {"bc": 0.0, "cql": 53.7, "cql_opal": 81.1, "cql_opal_c1": 55.3,
                                "cql_opal_z4": 68.7, "cql_opal_z16": 81.3},
@@ -168,7 +169,6 @@ def load_picks(results_dir: str, rows: list[dict]) -> dict[str, dict[str, str]]:
     """{env: {column: tag}} from every results/<env>/table.json (`{"columns": {column: tag}}`).
     Raises ValueError naming the file when a column is not a table column or the tag has no
     results file in that environment."""
-    known = {k for k, _ in OFFLINE_COLUMNS}
     tags = {(r["env"], r["tag"]) for r in rows}
     picks = {}
     for path in sorted(glob.glob(os.path.join(results_dir, "*", "table.json"))):
@@ -179,8 +179,8 @@ def load_picks(results_dir: str, rows: list[dict]) -> dict[str, dict[str, str]]:
         except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
             raise ValueError(f"table: {path}: expected {{\"columns\": {{column: tag}}}} ({e!r})") from None
         for col, tag in cols.items():
-            if col not in known:
-                raise ValueError(f"table: {path}: {col!r} is not a column (one of {sorted(known)})")
+            if col not in OFFLINE_KEYS:
+                raise ValueError(f"table: {path}: {col!r} is not a column (one of {sorted(OFFLINE_KEYS)})")
             if (env, tag) not in tags:
                 raise ValueError(f"table: {path}: column {col!r} names {tag!r}, but {env}/{tag}.json "
                                  "has no results")
@@ -198,8 +198,7 @@ def offline_table(rows: list[dict], last: int = 1, picks: dict[str, dict[str, st
             if env in by_env and tag in by_env[env] and tag != col:
                 by_env[env][col] = by_env[env][tag]
                 picked[env, col] = tag
-    known = {k for k, _ in OFFLINE_COLUMNS}
-    envs = sorted(e for e, m in by_env.items() if known & set(m))
+    envs = sorted(e for e, m in by_env.items() if OFFLINE_KEYS & set(m))
     if not envs:
         return ""
     cols = [(k, name) for k, name in OFFLINE_COLUMNS if any(k in by_env[e] for e in envs)]
@@ -240,8 +239,7 @@ def _episodes(rows) -> str:
 
 
 def other_table(rows: list[dict], last: int = 1) -> str:
-    known = {k for k, _ in OFFLINE_COLUMNS}
-    other = [r for r in rows if r["tag"] not in known]
+    other = [r for r in rows if r["tag"] not in OFFLINE_KEYS]
     if not other:
         return ""
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]

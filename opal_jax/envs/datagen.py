@@ -41,7 +41,7 @@ from flax import struct
 
 from opal_jax.envs import maps
 from opal_jax.envs.planner import get_planner
-from opal_jax.envs.registry import check_integrator, make_controller, make_env, parse_name
+from opal_jax.envs.registry import check_integrator, integrator_label, make_controller, make_env, parse_name
 from opal_jax.errors import ConfigError
 
 
@@ -194,7 +194,7 @@ def collect(env_name: str, num_transitions: int, seed: int = 0, *, controller=No
                 "episode_length": int(episode_length), "terminals": terminals,
                 "controller": type(controller).__name__, "generated_by": "opal_jax.envs.datagen"}
     if spec.robot == "antmaze":
-        metadata["integrator"] = integrator or "Euler"
+        metadata["integrator"] = integrator_label(spec.env_name, integrator)
     return ds, metadata
 
 

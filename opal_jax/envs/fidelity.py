@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.replay_episodes < 0:
         raise ConfigError(f"--replay-episodes {args.replay_episodes} must be >= 0")
     from opal_jax.data.loaders import load_dataset
-    from opal_jax.envs.registry import make_env, resolve_integrator
+    from opal_jax.envs.registry import integrator_label, make_env, resolve_integrator
 
     prim = P.Primitives.load(args.primitives)
     # the physics the dataset was collected with: the re-plays compare with its recorded states
@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.prior_episodes:
         summary.update(prior_episodes(prim, make_env(args.env, integrator=integrator), args.prior_episodes))
     summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env,
-                   integrator=integrator or "Euler" if "antmaze" in args.env else None)
+                   integrator=integrator_label(args.env, integrator))
     text = json.dumps(summary, indent=1)
     print(text)
     if args.out:

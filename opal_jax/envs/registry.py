@@ -78,6 +78,11 @@ def check_integrator(name: str, integrator: str | None) -> str | None:
     return None if integrator == "Euler" else integrator
 
 
+def integrator_label(name: str, integrator: str | None) -> str | None:
+    """What a results file or dataset records: 'Euler' or 'RK4' for an ant, None for a PointMaze."""
+    return (check_integrator(name, integrator) or "Euler") if parse_name(name).robot == "antmaze" else None
+
+
 def resolve_integrator(name: str, integrator: str | None, dataset: str | None) -> str | None:
     """The ant integrator a run on env `name` uses (None = Euler, our default): `integrator` (a
     flag), or the one the `dataset` file records (`data generate` writes `metadata/integrator`),

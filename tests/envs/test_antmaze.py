@@ -157,13 +157,16 @@ def test_cull_keeps_every_pair_that_can_touch():
 def test_make_env_builds_the_ant_with_the_integrator_asked_for():
     import mujoco
 
-    from opal_jax.envs.registry import check_integrator, make_env
+    from opal_jax.envs.registry import check_integrator, integrator_label, make_env
 
     assert make_env("antmaze-umaze").mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
     rk4 = make_env("antmaze-umaze-diverse", integrator="RK4")
     assert rk4.physics.integrator == "RK4" and rk4.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert check_integrator("antmaze-large", "Euler") is None and check_integrator("antmaze-large", "RK4") == "RK4"
     assert check_integrator("pointmaze-umaze", "Euler") is None
+    # what results files and datasets record
+    assert integrator_label("antmaze-medium-diverse", None) == "Euler" and integrator_label("antmaze-umaze", "RK4") == "RK4"
+    assert integrator_label("pointmaze-umaze", None) is None
     with pytest.raises(ConfigError, match="not an ant"):
         make_env("pointmaze-umaze", integrator="RK4")
     with pytest.raises(ConfigError, match="choose one of"):
