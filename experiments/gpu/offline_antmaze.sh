@@ -23,6 +23,8 @@
 # share one set.
 # INTEGRATOR=RK4 collects and evaluates with D4RL's integrator instead of ours (Euler): data in
 # data/<env>-RK4.hdf5, run dirs under runs/gpu/<env>-RK4, and every PLAN item needs a TAG.
+# EVAL_EVERY (default 50000 updates) spaces the 100-episode evaluations; RK4 steps cost ~4x Euler's
+# (CPU, docs/notes/ant.md), so under RK4 an evaluation takes a larger share of a time-limited call.
 # Run from the repo root on the device machine (the `run`
 # tool, carry=[".whl"]).
 set -u
@@ -67,7 +69,7 @@ for mt in $PLAN; do
   case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
   echo "[$(since) s] $tag: offline --method $m $X (limit $t s)"
   timeout $(( t + 60 )) python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 \
-    $P $X --num-updates $N --eval-every 50000 --time-limit "$t" --results-dir runs/gpu/results --run-dir "$RUNS" \
+    $P $X --num-updates $N --eval-every ${EVAL_EVERY:-50000} --time-limit "$t" --results-dir runs/gpu/results --run-dir "$RUNS" \
     --no-progress >> "runs/gpu/logs/${ENV}_$tag.log" 2>&1
   grep -E "^\[" "runs/gpu/logs/${ENV}_$tag.log" | tail -3
 done
