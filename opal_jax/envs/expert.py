@@ -193,13 +193,14 @@ class RandomGoalAntMaze(antmaze.AntMaze):
         return cell_xy + jax.random.uniform(jax.random.fold_in(key, 1), (2,), maxval=maps.GOAL_NOISE)
 
 
-def make_maze_evaluator(maze: str, controller: Controller, num_episodes: int, horizon: int):
+def make_maze_evaluator(maze: str, controller: Controller, num_episodes: int, horizon: int,
+                        physics: antmaze.PhysicsConfig = antmaze.PhysicsConfig()):
     """-> pure `run(params, key) -> eval.make_evaluator output` with planner + controller."""
     from opal_jax.envs import eval as eval_lib
     from opal_jax.envs.controllers import planner_policy
     from opal_jax.envs.planner import get_planner
 
-    env = RandomGoalAntMaze(maze, start="random", terminate_on_success=True)
+    env = RandomGoalAntMaze(maze, start="random", terminate_on_success=True, physics=physics)
     policy = planner_policy(get_planner(maze), controller)
     return eval_lib.make_evaluator(env, policy, num_episodes, horizon=horizon,
                                    init_carry=lambda s: s.info["goal"], num_trajectories=16)
@@ -252,6 +253,9 @@ class ExpertConfig:
     """the controller's summary JSON (command, card, wall-clock, success rate)."""
     resume: str = ""
     """an <out>/ckpt.msgpack to continue from ('': start fresh)."""
+    integrator: str = "Euler"
+    """MJX integrator of the arena (training) and the maze (evaluation): 'Euler' (ours) or 'RK4'
+    (D4RL's). A non-Euler evaluation writes controller_eval_<maze>_<integrator>.json."""
     eval_only: bool = False
     """skip training: evaluate the controller in --weights on --eval-maze (comma-separated
     mazes allowed) and write <out>/controller_eval_<maze>.json."""
@@ -261,7 +265,12 @@ def _parse(argv) -> ExpertConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax expert", description=__doc__.splitlines()[0])
     add_dataclass_flags(p, ExpertConfig, switches=("eval_only",),  # every width given, none empty
                         types={"hidden_sizes": lambda s: tuple(int(x) for x in s.split(","))})
-    return ExpertConfig(**vars(p.parse_args(argv)))
+    cfg = ExpertConfig(**vars(p.parse_args(argv)))
+    from opal_jax.envs.registry import INTEGRATORS
+
+    if cfg.integrator not in INTEGRATORS:
+        raise ConfigError(f"--integrator {cfg.integrator!r}: choose one of {INTEGRATORS}")
+    return cfg
 
 
 def _device() -> str:
@@ -273,12 +282,13 @@ def evaluate_on_maze(maze: str, controller: Controller, params, cfg: ExpertConfi
     """(summary, evaluator output) of controller + planner on `maze`: `cfg.eval_episodes`
     episodes from random start cells to random goal cells, `cfg.eval_horizon` steps."""
     t0 = time.time()
-    run = jax.jit(make_maze_evaluator(maze, controller, cfg.eval_episodes, cfg.eval_horizon))
+    run = jax.jit(make_maze_evaluator(maze, controller, cfg.eval_episodes, cfg.eval_horizon,
+                                      antmaze.PhysicsConfig(integrator=cfg.integrator)))
     out = jax.device_get(run(params, jax.random.PRNGKey(cfg.seed + 1)))
     success = np.asarray(out["success"]) > 0
     steps = np.asarray(out["steps"])
     summary = {"maze": maze, "task": "random start cell, random goal cell + U[0,1)^2, planner waypoints",
-               "episodes": int(success.size), "horizon": cfg.eval_horizon,
+               "integrator": cfg.integrator, "episodes": int(success.size), "horizon": cfg.eval_horizon,
                "success_rate": float(success.mean()),
                "mean_steps_to_success": float(steps[success].mean()) if success.any() else None,
                "final_distance_mean": float(np.mean(out["final_distance"])),
@@ -296,7 +306,8 @@ def evaluate_controller(cfg: ExpertConfig, argv: list[str] | None = None) -> lis
         row = {"command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
                "device": _device(), "weights": cfg.weights, **summary, "seed": cfg.seed,
                "date": utc_now()}
-        with open(os.path.join(cfg.out, f"controller_eval_{maze}.json"), "w") as f:
+        suffix = "" if cfg.integrator == "Euler" else f"_{cfg.integrator}"
+        with open(os.path.join(cfg.out, f"controller_eval_{maze}{suffix}.json"), "w") as f:
             json.dump(row, f, indent=1)
         print(json.dumps(row), flush=True)
         rows.append(row)
@@ -313,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     pcfg = ppo.PPOConfig(num_envs=cfg.num_envs, unroll_length=cfg.unroll_length, num_minibatches=cfg.num_minibatches,
                          update_epochs=cfg.update_epochs, hidden_sizes=tuple(cfg.hidden_sizes))
     hp = ppo.PPOHParams(learning_rate=cfg.learning_rate, entropy_coef=cfg.entropy_coef, gamma=cfg.gamma)
-    arena = AntGoalArena()
+    arena = AntGoalArena(antmaze.PhysicsConfig(integrator=cfg.integrator))
     env = wrap_for_training(arena, cfg.episode_length, batch_size=cfg.num_envs)
     state = jax.jit(lambda k: ppo.init(k, env, pcfg, hp))(jax.random.PRNGKey(cfg.seed))
     if cfg.resume:

@@ -87,6 +87,21 @@ def test_eval_only_flag_parses_and_reads_the_weights(tmp_path):
         expert.main(["--eval-only", "--weights", str(tmp_path / "none.msgpack"), "--out", str(tmp_path / "o")])
 
 
+def test_integrator_flag_reaches_the_maze_model(monkeypatch):
+    import mujoco
+
+    assert expert._parse([]).integrator == "Euler" and expert._parse(["--integrator", "RK4"]).integrator == "RK4"
+    with pytest.raises(ConfigError, match="choose one of"):
+        expert._parse(["--integrator", "rk4"])
+    # make_maze_evaluator hands its env to eval.make_evaluator: capture it instead of compiling a rollout
+    monkeypatch.setattr("opal_jax.envs.eval.make_evaluator", lambda env, *a, **k: env)
+    ctrl = expert.Controller((8,))
+    env = expert.make_maze_evaluator("umaze", ctrl, 2, 5, expert.antmaze.PhysicsConfig(integrator="RK4"))
+    assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    env = expert.make_maze_evaluator("umaze", ctrl, 2, 5)
+    assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+
+
 def test_committed_weights_load_through_the_registry():
     from opal_jax.envs.registry import make_controller
 
