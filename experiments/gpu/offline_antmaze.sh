@@ -23,6 +23,10 @@
 # share one set.
 # INTEGRATOR=RK4 collects and evaluates with D4RL's integrator instead of ours (Euler): data in
 # data/<env>-RK4.hdf5, run dirs under runs/gpu/<env>-RK4, and every PLAN item needs a TAG.
+# A PLAN item METHOD:rest gets what is left of CALL_BUDGET (seconds, counted from the call's
+# start, data and pretraining included, less 70 s of margin): so one call can generate data,
+# pretrain and train for as long as the call allows, e.g. with `timeout 588` around it,
+# CALL_BUDGET=588 ... "cql_opal_rk4=cql_opal:rest".
 # EVAL_EVERY (default 50000 updates) spaces the 100-episode evaluations; RK4 steps cost ~4x Euler's
 # (CPU, docs/notes/ant.md), so under RK4 an evaluation takes a larger share of a time-limited call.
 # Run from the repo root on the device machine (the `run`
@@ -34,6 +38,8 @@ OUT=${OUT:-runs/gpu/out}
 for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before any device time goes
   m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
     || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
+  t=${mt##*:}; [[ $t =~ ^[0-9]+$ ]] || { [ "$t" = rest ] && [[ ${CALL_BUDGET:-} =~ ^[0-9]+$ ]]; } \
+    || { echo "offline_antmaze.sh: '$mt': give seconds, or 'rest' with CALL_BUDGET=<seconds of the call> set"; exit 2; }
   [ -z "${INTEGRATOR:-}" ] || [ "${m#*=}" != "$m" ] \
     || { echo "offline_antmaze.sh: with INTEGRATOR=$INTEGRATOR give every item a tag (e.g. cql_opal_rk4=cql_opal:300): '$m' would share its results file with the Euler runs"; exit 2; }
 done
@@ -62,6 +68,10 @@ fi
 echo "primitives ready after $(since) s"
 for mt in $PLAN; do
   m=${mt%%:*}; t=${mt##*:}; tag=$m; X=""
+  if [ "$t" = rest ]; then  # what is left of CALL_BUDGET, less 70 s for the kill margin and the tarballs
+    t=$(( CALL_BUDGET - $(since) - 70 ))
+    [ "$t" -ge 60 ] || { echo "[$(since) s] $tag: only $t s left of CALL_BUDGET=$CALL_BUDGET; not started"; continue; }
+  fi
   if [ "${m#*=}" != "$m" ]; then  # TAG=METHOD: a variant with its own results file, flags from $ARGS_<TAG>
     tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"
   fi
