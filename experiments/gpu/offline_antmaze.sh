@@ -68,12 +68,12 @@ fi
 echo "primitives ready after $(since) s"
 for mt in $PLAN; do
   m=${mt%%:*}; t=${mt##*:}; tag=$m; X=""
+  if [ "${m#*=}" != "$m" ]; then  # TAG=METHOD: a variant with its own results file, flags from $ARGS_<TAG>
+    tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"
+  fi
   if [ "$t" = rest ]; then  # what is left of CALL_BUDGET, less 70 s for the kill margin and the tarballs
     t=$(( CALL_BUDGET - $(since) - 70 ))
     [ "$t" -ge 60 ] || { echo "[$(since) s] $tag: only $t s left of CALL_BUDGET=$CALL_BUDGET; not started"; continue; }
-  fi
-  if [ "${m#*=}" != "$m" ]; then  # TAG=METHOD: a variant with its own results file, flags from $ARGS_<TAG>
-    tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"
   fi
   case $m in bc) N=100000;; *) N=1000000;; esac
   case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
