@@ -39,7 +39,7 @@ from flax import struct
 
 from opal_jax.agents import bc
 from opal_jax.envs.plots import plot_visitation
-from opal_jax.envs.registry import integrator_label
+from opal_jax.envs.registry import default_dataset_path, integrator_label
 from opal_jax.errors import ConfigError
 from opal_jax.train.logging import utc_now
 
@@ -182,19 +182,15 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
-def default_dataset_path(env: str) -> str:
-    """Where `imitation` and `online` look for the undirected data: data/<env>-diverse.hdf5."""
-    return os.path.join("data", f"{dataset_env_name(env)}.hdf5")
-
-
 def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed: int = 0,
                      progress: bool = True, integrator: str | None = None):
-    """The undirected dataset: `path` (default data/<env>-diverse.hdf5) if it exists, else, with
+    """The undirected dataset: `path` (default `registry.default_dataset_path`: data/<env>-diverse.hdf5,
+    or data/<env>-diverse-RK4.hdf5 under RK4) if it exists, else, with
     `num_transitions > 0`, collected here by `envs/datagen.py` with the ant's `integrator` (and
     written to `path` if given)."""
     from opal_jax.data import load_dataset
 
-    default = default_dataset_path(env)
+    default = default_dataset_path(env, integrator)
     if os.path.exists(path or default):
         return load_dataset(path or default)
     if num_transitions > 0:
@@ -404,8 +400,8 @@ class DataAndPrimitivesConfig:
     come from (loaded, or collected / pre-trained here when missing)."""
 
     dataset: str | None = None
-    """Undirected dataset (default data/<env>-diverse.hdf5): the primitives (if pre-trained
-    here) and the dataset baselines (BC pre-training, SAC+BC)."""
+    """Undirected dataset (default data/<env>-diverse.hdf5, -RK4.hdf5 with --integrator RK4): the
+    primitives (if pre-trained here) and the dataset baselines (BC pre-training, SAC+BC)."""
     num_transitions: int = 0
     """If the dataset file is missing, collect this many transitions here (envs/datagen.py)."""
     data_seed: int = 0
@@ -432,7 +428,7 @@ class DataAndPrimitivesConfig:
         and the dataset file (--dataset or its default), if there is one yet."""
         from opal_jax.envs.registry import resolve_integrator
 
-        path = self.dataset or default_dataset_path(env)
+        path = self.dataset or default_dataset_path(env, self.integrator)
         return resolve_integrator(env, self.integrator, path if os.path.exists(path) else None)
 
     def primitive_settings(self, env_id: str) -> PrimitiveSettings:

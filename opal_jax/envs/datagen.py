@@ -41,7 +41,14 @@ from flax import struct
 
 from opal_jax.envs import maps
 from opal_jax.envs.planner import get_planner
-from opal_jax.envs.registry import check_integrator, integrator_label, make_controller, make_env, parse_name
+from opal_jax.envs.registry import (
+    check_integrator,
+    default_dataset_path,
+    integrator_label,
+    make_controller,
+    make_env,
+    parse_name,
+)
 from opal_jax.errors import ConfigError
 
 
@@ -70,7 +77,8 @@ class CollectConfig:
     """the ant's MJX integrator: Euler (ours, ~4x cheaper per step) or RK4 (D4RL's). Recorded in
     the file's metadata; `offline` evaluates with the integrator its dataset records."""
     out: str | None = None
-    """output file (default data/<dataset name>.hdf5); a .png picture is written beside it."""
+    """output file (default data/<dataset name>.hdf5, data/<dataset name>-RK4.hdf5 under RK4); a .png
+    picture is written beside it."""
     plot: bool = True
     """write the picture."""
 
@@ -210,7 +218,7 @@ def main(argv: list[str]) -> int:
 
     cfg = _parse(argv)
     spec = parse_name(cfg.env)
-    out = cfg.out or os.path.join("data", f"{spec.dataset_name}.hdf5")
+    out = cfg.out or default_dataset_path(cfg.env, cfg.integrator)
     t0 = time.time()
     ds, meta = collect(cfg.env, cfg.num_transitions, cfg.seed, action_noise=cfg.action_noise,
                        episode_length=cfg.episode_length, num_envs=cfg.num_envs, chunk=cfg.chunk,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import os
 
 from opal_jax.envs import maps
 from opal_jax.errors import ConfigError
@@ -81,6 +82,15 @@ def check_integrator(name: str, integrator: str | None) -> str | None:
 def integrator_label(name: str, integrator: str | None) -> str | None:
     """What a results file or dataset records: 'Euler' or 'RK4' for an ant, None for a PointMaze."""
     return (check_integrator(name, integrator) or "Euler") if parse_name(name).robot == "antmaze" else None
+
+
+def default_dataset_path(name: str, integrator: str | None = None) -> str:
+    """Where `data generate` writes env `name`'s dataset by default, and where `imitation` and
+    `online` look for it: data/<dataset name>.hdf5, or data/<dataset name>-RK4.hdf5 for an ant
+    collected under RK4, so that file never replaces the Euler one (the GPU scripts' `data_file`
+    names the same)."""
+    integ = check_integrator(name, integrator)
+    return os.path.join("data", f"{parse_name(name).dataset_name}{'-' + integ if integ else ''}.hdf5")
 
 
 def resolve_integrator(name: str, integrator: str | None, dataset: str | None) -> str | None:

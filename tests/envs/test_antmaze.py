@@ -304,3 +304,16 @@ def test_mjx_matches_cpu_mujoco():
     assert max(wall["err"][:50]) < 5e-3, wall["err"][:50]
     assert rolled["wall_steps"] >= 1 and rolled["upper_leg_steps"] >= 1 and rolled["min_y"] > -2.0
     assert max(rolled["err"][:50]) < 5e-3, rolled["err"][:50]
+
+
+def test_default_dataset_path_keeps_rk4_data_apart_from_euler():
+    """`data generate`'s default output (and `imitation`/`online`'s default input) gets -RK4 under
+    RK4, so an RK4 collection never replaces the Euler file; PointMaze ignores the suffix."""
+    from opal_jax.envs.registry import default_dataset_path
+
+    assert default_dataset_path("antmaze-medium") == os.path.join("data", "antmaze-medium-diverse.hdf5")
+    assert default_dataset_path("antmaze-medium-diverse", "Euler") == os.path.join("data", "antmaze-medium-diverse.hdf5")
+    assert default_dataset_path("antmaze-large-diverse", "RK4") == os.path.join("data", "antmaze-large-diverse-RK4.hdf5")
+    assert default_dataset_path("pointmaze-umaze-diverse", "Euler") == os.path.join("data", "pointmaze-umaze-diverse.hdf5")
+    with pytest.raises(ConfigError):
+        default_dataset_path("pointmaze-umaze", "RK4")

@@ -221,3 +221,31 @@ def test_rollouts_use_the_integrator_the_dataset_records(tmp_path):
         with pytest.raises(ConfigError, match="collected with RK4"):
             cls(env=env, dataset=rk4, integrator="Euler").physics(env)
     assert imitation.cached_env("antmaze-umaze", integrator="RK4").physics.integrator == "RK4"
+
+
+def test_default_dataset_is_the_one_of_the_integrator_asked_for(tmp_path, monkeypatch):
+    """Without --dataset, imitation and online look where `data generate` writes by default:
+    data/<env>-diverse.hdf5 for Euler and data/<env>-diverse-RK4.hdf5 for RK4, so asking for RK4
+    next to an Euler file neither loads nor trips on the Euler data."""
+    from experiments.online import OnlineExpConfig
+    from opal_jax.data.writers import write_d4rl
+
+    monkeypatch.chdir(tmp_path)
+    rng = np.random.default_rng(0)
+
+    def tiny(n):
+        return Dataset.from_arrays(rng.normal(size=(n, 29)).astype(np.float32), rng.uniform(-1, 1, (n, 8)),
+                                   np.zeros(n), np.zeros(n, bool), np.arange(n) % 10 == 9, source="mem")
+
+    (tmp_path / "data").mkdir()
+    write_d4rl(tiny(20), "data/antmaze-umaze-diverse.hdf5", metadata={"integrator": "Euler"})
+    env = "antmaze-umaze"
+    for cls in (imitation.ImitationConfig, OnlineExpConfig):
+        assert cls(env=env).physics(env) is None
+        assert cls(env=env, integrator="RK4").physics(env) == "RK4"  # no RK4 file yet: the flag
+    with pytest.raises(ConfigError, match="antmaze-umaze-diverse-RK4.hdf5 not found"):
+        imitation.load_dataset_for(env, None, integrator="RK4")
+    write_d4rl(tiny(30), "data/antmaze-umaze-diverse-RK4.hdf5", metadata={"integrator": "RK4"})
+    assert len(imitation.load_dataset_for(env, None, integrator="RK4")) == 30
+    assert len(imitation.load_dataset_for(env, None)) == 20
+    assert imitation.ImitationConfig(env=env, integrator="RK4").physics(env) == "RK4"
