@@ -2,8 +2,9 @@
 
 `python -m opal_jax expert` (`make expert`) trains it on MJX (GPU), evaluates it with the BFS
 planner in the medium maze (random start and goal cells, 1000-step episodes), and writes
-`opal_jax/envs/assets/ant_controller.msgpack` (weights) + `ant_controller.json` (command, card,
-wall-clock, success rate). `load_controller()` gives datagen / eval the committed controller.
+`<out>/ant_controller.msgpack` (weights) + `ant_controller.json` (command, card, wall-clock,
+success rate); `--install` also copies both over the committed controller in
+`opal_jax/envs/assets/`, the one `load_controller()` gives datagen / eval.
 
 Controller input (SPEC §5): the 27-d body state (the observation without xy) and the vector
 from the torso to the waypoint. Before the network it is made heading-invariant: the vector and
@@ -247,12 +248,22 @@ class ExpertConfig:
     """seed of the training (the evaluation uses seed + 1)."""
     out: str = "runs/expert"
     """run directory: train_log.csv, ckpt.msgpack, evaluation files."""
-    weights: str = WEIGHTS
-    """where the trained controller is written (and read by --eval-only)."""
-    results: str = RESULTS
-    """the controller's summary JSON (command, card, wall-clock, success rate)."""
+    weights: str = ""
+    """the controller --eval-only reads ('': the committed one, opal_jax/envs/assets/), and where
+    training writes it besides <out>/ant_controller.msgpack ('': nowhere else, or the committed
+    one with --install)."""
+    results: str = ""
+    """where training writes the controller's summary JSON (command, card, wall-clock, success
+    rate) besides <out>/ant_controller.json ('': nowhere else, or the committed one with
+    --install)."""
+    install: bool = False
+    """replace the committed controller (opal_jax/envs/assets/ant_controller.{msgpack,json}), the
+    one data generation and evaluation load, with the one trained here. Off by default, so a
+    short trial run leaves it alone."""
     resume: str = ""
-    """an <out>/ckpt.msgpack to continue from ('': start fresh)."""
+    """an <out>/ckpt.msgpack to continue from ('': start fresh). Its integrator (ckpt.json beside
+    it) may differ from --integrator, e.g. to fine-tune an Euler controller under RK4: a warning
+    says so."""
     integrator: str = "Euler"
     """MJX integrator of the arena (training) and the maze (evaluation): 'Euler' (ours) or 'RK4'
     (D4RL's). A non-Euler evaluation writes controller_eval_<maze>_<integrator>.json."""
@@ -263,14 +274,44 @@ class ExpertConfig:
 
 def _parse(argv) -> ExpertConfig:
     p = argparse.ArgumentParser(prog="python -m opal_jax expert", description=__doc__.splitlines()[0])
-    add_dataclass_flags(p, ExpertConfig, switches=("eval_only",),  # every width given, none empty
+    add_dataclass_flags(p, ExpertConfig, switches=("eval_only", "install"),  # every width given, none empty
                         types={"hidden_sizes": lambda s: tuple(int(x) for x in s.split(","))})
     cfg = ExpertConfig(**vars(p.parse_args(argv)))
     from opal_jax.envs.registry import INTEGRATORS
 
     if cfg.integrator not in INTEGRATORS:
         raise ConfigError(f"--integrator {cfg.integrator!r}: choose one of {INTEGRATORS}")
+    if cfg.eval_only and cfg.install:
+        raise ConfigError("--install replaces the committed controller with a trained one: drop --eval-only")
     return cfg
+
+
+def output_paths(cfg: ExpertConfig) -> tuple[list[str], list[str]]:
+    """(weights files, summary files) that training writes: the run directory's, plus --weights /
+    --results when given, plus the committed asset's with --install."""
+    weights = [os.path.join(cfg.out, "ant_controller.msgpack")]
+    results = [os.path.join(cfg.out, "ant_controller.json")]
+    for paths, extra, asset in ((weights, cfg.weights, WEIGHTS), (results, cfg.results, RESULTS)):
+        for path in (extra, asset if cfg.install else ""):
+            if path and os.path.abspath(path) not in map(os.path.abspath, paths):
+                paths.append(path)
+    return weights, results
+
+
+def resume_warning(resume: str, integrator: str) -> str | None:
+    """What to warn about when `--resume resume` trains under `integrator`: the checkpoint was
+    trained under another one, or records none (ckpt.json missing: a checkpoint from before
+    2026-12-22, trained under Euler unless its command said otherwise). None when they agree."""
+    meta_path = os.path.join(os.path.dirname(resume), "ckpt.json")
+    try:
+        with open(meta_path) as f:
+            saved = json.load(f).get("integrator")
+    except FileNotFoundError:
+        return (f"{resume} records no integrator ({meta_path} missing); training goes on under {integrator}")
+    if saved != integrator:
+        return (f"{resume} was trained under {saved}; training goes on under {integrator} "
+                f"(the controller saved from here mixes the two)")
+    return None
 
 
 def _device() -> str:
@@ -299,12 +340,12 @@ def evaluate_on_maze(maze: str, controller: Controller, params, cfg: ExpertConfi
 def evaluate_controller(cfg: ExpertConfig, argv: list[str] | None = None) -> list[dict]:
     """Success of the saved controller + planner on each maze of `cfg.eval_maze` (random start
     and goal cells, `eval_horizon` steps); one JSON per maze under `cfg.out`."""
-    controller, params = load_controller(path=cfg.weights)
+    controller, params = load_controller(path=cfg.weights or WEIGHTS)
     rows = []
     for maze in [m for m in cfg.eval_maze.split(",") if m]:
         summary, _ = evaluate_on_maze(maze, controller, params, cfg)
         row = {"command": "python -m opal_jax expert " + " ".join(shlex.quote(a) for a in (argv or [])),
-               "device": _device(), "weights": cfg.weights, **summary, "seed": cfg.seed,
+               "device": _device(), "weights": cfg.weights or WEIGHTS, **summary, "seed": cfg.seed,
                "date": utc_now()}
         suffix = "" if cfg.integrator == "Euler" else f"_{cfg.integrator}"
         with open(os.path.join(cfg.out, f"controller_eval_{maze}{suffix}.json"), "w") as f:
@@ -328,6 +369,9 @@ def main(argv: list[str] | None = None) -> int:
     env = wrap_for_training(arena, cfg.episode_length, batch_size=cfg.num_envs)
     state = jax.jit(lambda k: ppo.init(k, env, pcfg, hp))(jax.random.PRNGKey(cfg.seed))
     if cfg.resume:
+        warning = resume_warning(cfg.resume, cfg.integrator)
+        if warning:
+            print(f"[expert] warning: {warning}", flush=True)
         with open(cfg.resume, "rb") as f:
             saved = serialization.from_bytes(
                 {"policy": state.policy_params, "value": state.value_params, "opt": state.opt_state,
@@ -361,12 +405,16 @@ def main(argv: list[str] | None = None) -> int:
                 "obs_stats": state.obs_stats, "step": state.step}
         with open(os.path.join(cfg.out, "ckpt.msgpack"), "wb") as f:
             f.write(serialization.to_bytes(jax.device_get(ckpt)))
+        with open(os.path.join(cfg.out, "ckpt.json"), "w") as f:  # what --resume checks
+            json.dump({"integrator": cfg.integrator, "update": upd}, f)
         save_controller(os.path.join(cfg.out, "ant_controller.msgpack"), state.policy_params, state.obs_stats,
                         cfg.hidden_sizes)
         if time.time() - t_train >= cfg.train_seconds or upd >= cfg.max_updates:
             break
     train_seconds = time.time() - t_train
-    save_controller(cfg.weights, state.policy_params, state.obs_stats, cfg.hidden_sizes)
+    weight_paths, result_paths = output_paths(cfg)
+    for path in weight_paths:
+        save_controller(path, state.policy_params, state.obs_stats, cfg.hidden_sizes)
 
     controller = Controller(tuple(cfg.hidden_sizes))
     params = (state.policy_params, state.obs_stats)
@@ -387,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
         "eval": eval_summary,
         "wall_clock_seconds": round(time.time() - t_start, 1),
     }
-    for path in {cfg.results, os.path.join(cfg.out, "ant_controller.json")}:
+    for path in result_paths:
         with open(path, "w") as f:
             json.dump(result, f, indent=1)
     np.savez(os.path.join(cfg.out, "eval_trajectories.npz"), xy=np.asarray(out["xy"]), goal=np.asarray(out["goal"]),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,3 +112,37 @@ def test_committed_weights_load_through_the_registry():
     obs = jnp.asarray(_random_obs(np.random.default_rng(2)), jnp.float32)
     a = np.asarray(ctrl(params, obs, obs[:2] + jnp.array([3.0, 0.0]), jax.random.PRNGKey(0)))
     assert a.shape == (8,) and np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1.0)
+
+
+def test_resume_warns_when_the_checkpoint_ran_under_another_integrator(tmp_path):
+    """`expert --resume` reads the integrator from ckpt.json beside the checkpoint (written with
+    every save) and warns when it differs from --integrator, or when it is not recorded."""
+    import json
+
+    ckpt = tmp_path / "ckpt.msgpack"
+    ckpt.write_bytes(b"")
+    assert "records no integrator" in expert.resume_warning(str(ckpt), "RK4")
+    (tmp_path / "ckpt.json").write_text(json.dumps({"integrator": "Euler", "update": 40}))
+    assert expert.resume_warning(str(ckpt), "Euler") is None
+    message = expert.resume_warning(str(ckpt), "RK4")
+    assert "trained under Euler" in message and "under RK4" in message
+
+
+def test_training_leaves_the_committed_controller_alone_unless_installed(tmp_path):
+    """A trial `make expert` writes into its run directory only; `--install` (or explicit
+    --weights / --results) adds the other destinations, each once."""
+    out = str(tmp_path / "run")
+    weights, results = expert.output_paths(expert._parse(["--out", out]))
+    assert weights == [os.path.join(out, "ant_controller.msgpack")]
+    assert results == [os.path.join(out, "ant_controller.json")]
+    weights, results = expert.output_paths(expert._parse(["--out", out, "--install"]))
+    assert weights == [os.path.join(out, "ant_controller.msgpack"), expert.WEIGHTS]
+    assert results == [os.path.join(out, "ant_controller.json"), expert.RESULTS]
+    extra = str(tmp_path / "w.msgpack")
+    weights, _ = expert.output_paths(expert._parse(["--out", out, "--weights", extra,
+                                                    "--results", os.path.join(out, "ant_controller.json")]))
+    assert weights == [os.path.join(out, "ant_controller.msgpack"), extra]
+    assert expert.output_paths(expert._parse(["--out", out, "--results", os.path.join(out, "ant_controller.json")]))[1] \
+        == [os.path.join(out, "ant_controller.json")]
+    with pytest.raises(ConfigError, match="--install"):
+        expert._parse(["--eval-only", "--install"])
