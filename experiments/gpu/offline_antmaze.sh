@@ -26,7 +26,7 @@
 # A PLAN item METHOD:rest gets what is left of CALL_BUDGET (seconds, counted from the call's
 # start, data and pretraining included, less 70 s of margin): so one call can generate data,
 # pretrain and train for as long as the call allows, e.g. with `timeout 588` around it,
-# CALL_BUDGET=588 ... "cql_opal_rk4=cql_opal:rest".
+# CALL_BUDGET=588 ... "cql_opal_rk4=cql_opal:rest". Only the last item may take `rest`.
 # EVAL_EVERY (default 50000 updates) spaces the 100-episode evaluations; RK4 steps cost ~4x Euler's
 # (CPU, docs/notes/ant.md), so under RK4 an evaluation takes a larger share of a time-limited call.
 # Run from the repo root on the device machine (the `run`
@@ -35,11 +35,14 @@ set -u
 ENV=${1:-antmaze-medium-diverse}
 PLAN=${2-"cql_opal:240 iql:90 cql:90 cql_opal_c1:60 bc:40"}  # "" = data (+ PRETRAIN) only
 OUT=${OUT:-runs/gpu/out}
+read -ra items <<< "$PLAN"; n=${#items[@]}; i=0
 for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before any device time goes
   m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
     || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
   t=${mt##*:}; [[ $t =~ ^[0-9]+$ ]] || { [ "$t" = rest ] && [[ ${CALL_BUDGET:-} =~ ^[0-9]+$ ]]; } \
     || { echo "offline_antmaze.sh: '$mt': give seconds, or 'rest' with CALL_BUDGET=<seconds of the call> set"; exit 2; }
+  i=$((i + 1)); [ "$t" != rest ] || [ "$i" = "$n" ] \
+    || { echo "offline_antmaze.sh: '$mt': only the last item may take 'rest' (what it leaves is nothing)"; exit 2; }
   [ -z "${INTEGRATOR:-}" ] || [ "${m#*=}" != "$m" ] \
     || { echo "offline_antmaze.sh: with INTEGRATOR=$INTEGRATOR give every item a tag (e.g. cql_opal_rk4=cql_opal:300): '$m' would share its results file with the Euler runs"; exit 2; }
 done

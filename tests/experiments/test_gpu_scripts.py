@@ -1,0 +1,55 @@
+"""experiments/gpu/offline_antmaze.sh rejects a bad plan before it spends any device time: each
+case below exits 2 with its message before the script's setup (wheel install, data) starts. The
+script runs from a copy of experiments/gpu in a temporary folder, with a `python3` that fails, so
+nothing is installed or written in the checkout."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+
+
+def run_plan(tmp_path, plan: str, **env: str) -> subprocess.CompletedProcess:
+    shutil.copytree(os.path.join(ROOT, "experiments", "gpu"), tmp_path / "experiments" / "gpu")
+    stub = tmp_path / "stub"
+    stub.mkdir()
+    (stub / "python3").write_text("#!/bin/sh\necho stub python3 \"$@\"\nexit 1\n")
+    (stub / "python3").chmod(0o755)
+    full = {k: v for k, v in os.environ.items()
+            if k not in ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRIMITIVES", "OUT")}
+    full.update(env, PATH=f"{stub}:{os.environ.get('PATH', '/usr/bin:/bin')}", OUT=str(tmp_path / "out"))
+    return subprocess.run(["bash", "experiments/gpu/offline_antmaze.sh", "antmaze-medium-diverse", plan],
+                          cwd=tmp_path, env=full, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("plan, env, message", [
+    ("bad-tag=cql:60", {}, "must be a shell name"),
+    ("cql:sixty", {}, "give seconds, or 'rest'"),
+    ("cql:rest", {}, "give seconds, or 'rest'"),  # rest without CALL_BUDGET
+    ("a=cql:rest b=iql:60", {"CALL_BUDGET": "588"}, "only the last item may take 'rest'"),
+    ("a=cql:rest a=cql:rest", {"CALL_BUDGET": "588"}, "only the last item may take 'rest'"),
+    ("cql:60", {"INTEGRATOR": "RK4"}, "give every item a tag"),
+    ("cql_opal:60", {"PRETRAIN": "100:1000", "PRIMITIVES": "/tmp"}, "set PRETRAIN or PRIMITIVES, not both"),
+])
+def test_bad_plans_exit_2_before_setup(tmp_path, plan, env, message):
+    proc = run_plan(tmp_path, plan, **env)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert message in proc.stdout
+    assert "stub python3" not in proc.stdout  # setup's pip install never ran
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("plan", ["a=cql:60 b=iql:rest", "  cql_opal:240   iql:90 "])
+def test_good_plans_pass_the_checks_and_reach_setup(tmp_path, plan):
+    """The checks pass; setup starts and stops at the (stub) wheel install with its own exit 1."""
+    proc = run_plan(tmp_path, plan, CALL_BUDGET="588")
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "offline_antmaze.sh:" not in proc.stdout
+    assert "stub python3 -m pip install" in proc.stdout
