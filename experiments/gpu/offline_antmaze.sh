@@ -22,7 +22,8 @@
 # carried in, e.g. under .whl/) to cql_opal as they are: no pretraining, so two calls' arms
 # share one set.
 # INTEGRATOR=RK4 collects and evaluates with D4RL's integrator instead of ours (Euler): data in
-# data/<env>-RK4.hdf5, run dirs under runs/gpu/<env>-RK4, and every PLAN item needs a TAG.
+# data/<env>-RK4.hdf5, run dirs under runs/gpu/<env>-RK4, and every PLAN item needs a TAG
+# (INTEGRATOR=Euler is the default, as if unset; experiments/gpu/physics.sh).
 # A PLAN item METHOD:rest gets what is left of CALL_BUDGET (seconds, counted from the call's
 # start, data and pretraining included, less 70 s of margin): so one call can generate data,
 # pretrain and train for as long as the call allows, e.g. with `timeout 588` around it,
@@ -35,6 +36,7 @@ set -u
 ENV=${1:-antmaze-medium-diverse}
 PLAN=${2-"cql_opal:240 iql:90 cql:90 cql_opal_c1:60 bc:40"}  # "" = data (+ PRETRAIN) only
 OUT=${OUT:-runs/gpu/out}
+. experiments/gpu/physics.sh  # INTEGRATOR checked (Euler = unset), data_file, runs_dir
 read -ra items <<< "$PLAN"; n=${#items[@]}; i=0
 for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before any device time goes
   m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
@@ -54,7 +56,7 @@ fi
 DATA=$(data_file "$ENV")
 ensure_data "$ENV"
 echo "data ready after $(since) s"
-RUNS=runs/gpu/$ENV${INTEGRATOR:+-$INTEGRATOR}  # other physics, other data: their own run dirs
+RUNS=$(runs_dir "$ENV")
 OPAL_DIR=$RUNS/opal; PRIM_ARGS=""
 if [ -n "${PRIMITIVES:-}" ]; then
   PRIM_ARGS="--primitives $PRIMITIVES"

@@ -17,6 +17,7 @@ set -u
 PRIM=${1:?primitives dir}
 PLAN=${2:-"sac_opal:sparse:230 sac_opal:dense:230"}
 OUT=${OUT:-runs/gpu/out}
+. experiments/gpu/physics.sh  # INTEGRATOR checked (Euler = unset), data_file
 for job in $PLAN; do  # before any device time goes
   [ -z "${INTEGRATOR:-}" ] || [[ $job == *--tag,* ]] \
     || { echo "online_antmaze.sh: with INTEGRATOR=$INTEGRATOR give '$job' a --tag (4th field): its results would share a file with the Euler runs"; exit 2; }

@@ -21,8 +21,8 @@ python3 -c "import mujoco, mujoco.mjx, tyro, tensorboardX" || { echo "setup.sh: 
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/card.txt"
 # ensure_data ENV: data/<ENV>.hdf5, our recipe with seed 0, generated unless it is there (it
 # stays while the machine is warm). INTEGRATOR=RK4 collects with D4RL's integrator instead, into
-# data/<ENV>-RK4.hdf5 (`data_file ENV` names the file either way).
-data_file() { echo "data/$1${INTEGRATOR:+-$INTEGRATOR}.hdf5"; }
+# data/<ENV>-RK4.hdf5 (`data_file ENV` of physics.sh names the file either way).
+. experiments/gpu/physics.sh
 ensure_data() {
   [ -f "$(data_file "$1")" ] || python3 -m opal_jax data generate --env "$1" --seed 0 --out "$(data_file "$1")" \
     ${INTEGRATOR:+--integrator "$INTEGRATOR"} 2>&1 | tail -3
