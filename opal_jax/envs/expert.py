@@ -413,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
             break
     train_seconds = time.time() - t_train
     weight_paths, result_paths = output_paths(cfg)
-    for path in weight_paths:
+    for path in weight_paths[1:]:  # [0], <out>/ant_controller.msgpack, was written in the loop's last pass
         save_controller(path, state.policy_params, state.obs_stats, cfg.hidden_sizes)
 
     controller = Controller(tuple(cfg.hidden_sizes))
