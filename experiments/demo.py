@@ -3,7 +3,11 @@
 1. generate a PointMaze umaze "diverse" dataset (D4RL recipe, MJX; cached under data/),
 2. CQL+OPAL: pretrain OPAL, relabel, fine-tune the primitive policy, CQL over latents,
 3. flat CQL on the same data,
-4. evaluate both under the D4RL protocol (100 episodes per seed) and print the table.
+4. evaluate both under the D4RL protocol (100 episodes per seed) and print the table, with the
+   committed results of the same commands (results/<env>/) beside it.
+
+Results go to runs/demo/results/<env>/<method>.json (`--results-dir results` replaces the
+committed files instead), checkpoints and logs to runs/demo/.
 
 Every phase shows a progress bar; settings are the `pointmaze` presets of
 experiments/configs/offline.py (small networks, a few thousand updates), sized to finish in a
@@ -24,7 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", default="0,1", help="seeds, comma-separated (default: %(default)s)")
     p.add_argument("--num-transitions", type=int, default=None, help="default: the preset (20000)")
     p.add_argument("--dataset", default=None, help="use this file instead of generating/caching one")
-    p.add_argument("--results-dir", default="results", help="where <env>/<method>.json go (default: %(default)s)")
+    p.add_argument("--results-dir", default=os.path.join("runs", "demo", "results"),
+                   help="where <env>/<method>.json go (default: %(default)s; `results` rewrites the committed files)")
     p.add_argument("--run-dir", default=os.path.join("runs", "demo"), help="checkpoints and logs (default: %(default)s)")
     p.add_argument("--methods", default="cql_opal,cql", help="comma-separated offline methods (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="tiny step counts (a smoke run, not a result)")
@@ -61,8 +66,34 @@ def main(argv: list[str] | None = None) -> int:
         offline.run(offline.parse_args(argv_m), argv_m)
     print()
     print(table.render(args.results_dir, with_details=False))
+    ref = [] if args.quick else committed_reference(spec.dataset_name, args.methods.split(","), args.results_dir)
+    if ref:
+        print("\n[demo] the committed results of these commands, for comparison (MJX rollouts differ a little "
+              "between machines; docs/RESULTS.md):")
+        print("\n".join(ref))
     print(f"\n[demo] done in {time.time() - t0:.0f} s")
     return 0
+
+
+def committed_reference(dataset_name: str, methods: list[str], results_dir: str, committed: str = "results") -> list[str]:
+    """One line per method with a committed results/<env>/<method>.json (and a results dir other
+    than that one): its success per seed and mean +- std, device and date."""
+    import json
+
+    from experiments import table
+
+    if os.path.abspath(results_dir) == os.path.abspath(committed):
+        return []
+    lines = []
+    for method in methods:
+        path = os.path.join(committed, dataset_name, f"{method}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                r = json.load(f)
+            seeds = ", ".join(f"{100 * x:.0f}" for x in table.seed_success(r))
+            lines.append(f"  {path}: {table.cell(table.seed_success(r))} % (seeds {seeds}; "
+                         f"{r.get('device', '?')}, {r.get('date', '?')})")
+    return lines
 
 
 if __name__ == "__main__":
