@@ -68,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table.render(args.results_dir, with_details=False))
     ref = [] if args.quick else committed_reference(spec.dataset_name, args.methods.split(","), args.results_dir)
     if ref:
-        print("\n[demo] the committed results of these commands, for comparison (MJX rollouts differ a little "
-              "between machines; docs/RESULTS.md):")
+        print("\n[demo] the committed results of these commands, for comparison (MJX rollouts are not bit-identical "
+              "across machines, and 2-seed figures move with them: docs/RESULTS.md, PointMaze umaze):")
         print("\n".join(ref))
     print(f"\n[demo] done in {time.time() - t0:.0f} s")
     return 0
@@ -79,6 +79,8 @@ def committed_reference(dataset_name: str, methods: list[str], results_dir: str,
     """One line per method with a committed results/<env>/<method>.json (and a results dir other
     than that one): its success per seed and mean +- std, device and date."""
     import json
+
+    import numpy as np
 
     from experiments import table
 
@@ -90,9 +92,9 @@ def committed_reference(dataset_name: str, methods: list[str], results_dir: str,
         if os.path.exists(path):
             with open(path) as f:
                 r = json.load(f)
-            seeds = ", ".join(f"{100 * x:.0f}" for x in table.seed_success(r))
-            lines.append(f"  {path}: {table.cell(table.seed_success(r))} % (seeds {seeds}; "
-                         f"{r.get('device', '?')}, {r.get('date', '?')})")
+            success = 100 * np.asarray(table.seed_success(r), float)
+            lines.append(f"  {path}: {success.mean():.1f} +- {success.std():.1f} % over {success.size} seeds "
+                         f"({', '.join(f'{x:.0f}' for x in success)}; {r.get('device', '?')}, {r.get('date', '?')})")
     return lines
 
 

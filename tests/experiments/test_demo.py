@@ -30,7 +30,7 @@ def test_committed_reference_reads_the_committed_files(tmp_path):
     lines = demo.committed_reference("pointmaze-umaze-diverse", ["cql_opal", "cql"], str(tmp_path / "runs"),
                                      committed=str(tmp_path / "results"))
     assert len(lines) == 1  # no cql_opal.json committed: no line for it
-    assert "50.0 +- 25.0 (2) %" in lines[0] and "seeds 75, 25" in lines[0] and "2026-12-17" in lines[0]
+    assert "50.0 +- 25.0 % over 2 seeds (75, 25;" in lines[0] and "2026-12-17" in lines[0]
     # writing into the committed dir itself: nothing to compare with
     assert demo.committed_reference("pointmaze-umaze-diverse", ["cql"], str(tmp_path / "results"),
                                     committed=str(tmp_path / "results")) == []
