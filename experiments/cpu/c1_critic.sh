@@ -12,6 +12,8 @@
 #   z2      --latent-dim 2 (= PointMaze's action dim: no latent directions the data never uses)
 #   w20     --lagrange false --cql-weight 20 (a fixed, 4x stronger CQL weight)
 #   zs1     --z-scale 1 (the task policy bounded to [-1, 1]^8 instead of the data's 99.9 % quantile)
+#   zsample --z-mode sample (relabel with z sampled from q(z|tau), not its mean: the directions the
+#           encoder leaves at the prior carry the prior's spread in the data instead of ~0)
 # Results: runs/c1/results/<env>/c1_<arm>.json (field critic_check: Q on the data against the
 # return bounds); run dirs runs/c1/<env>/. At the end every arm found there is collected into
 # results/<env>/c1ab/ (its JSON, its training CSV every 1k updates) with q_data.png, Q on the
@@ -26,13 +28,14 @@ N=${NUM_UPDATES:-12000}
 run() { $PY -m opal_jax offline --env $ENV --dataset "$D" --method cql_opal_c1 --seeds "$SEEDS" --num-updates "$N" \
   --eval-every $((N / 2)) --results-dir runs/c1/results --run-dir runs/c1/$ENV --no-progress "$@"; }
 P=runs/c1/$ENV/c1_preset/pretrain
-for arm in ${ARMS:-preset nomax z2 w20 zs1}; do
+for arm in ${ARMS:-preset nomax z2 w20 zs1 zsample}; do
   case $arm in
     preset) run --tag c1_preset ;;
     nomax) run --tag c1_nomax --max-target-backup false --primitives $P ;;
     z2) run --tag c1_z2 --latent-dim 2 ;;
     w20) run --tag c1_w20 --lagrange false --cql-weight 20 --primitives $P ;;
     zs1) run --tag c1_zs1 --z-scale 1 --primitives $P ;;
+    zsample) run --tag c1_zsample --z-mode sample --primitives $P ;;
     *) echo "c1_critic.sh: unknown arm '$arm'"; exit 2 ;;
   esac
 done
