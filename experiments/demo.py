@@ -76,8 +76,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def committed_reference(dataset_name: str, methods: list[str], results_dir: str, committed: str = "results") -> list[str]:
-    """One line per method with a committed results/<env>/<method>.json (and a results dir other
-    than that one): its success per seed and mean +- std, device and date."""
+    """One line per method whose committed results/<env>/<method>.json ran on the same seeds and
+    dataset file as this run's <results_dir>/<env>/<method>.json (and a results dir other than
+    the committed one): its success per seed and mean +- std, device and date."""
     import json
 
     import numpy as np
@@ -89,9 +90,14 @@ def committed_reference(dataset_name: str, methods: list[str], results_dir: str,
     lines = []
     for method in methods:
         path = os.path.join(committed, dataset_name, f"{method}.json")
-        if os.path.exists(path):
+        mine = os.path.join(results_dir, dataset_name, f"{method}.json")
+        if os.path.exists(path) and os.path.exists(mine):
             with open(path) as f:
                 r = json.load(f)
+            with open(mine) as f:
+                m = json.load(f)
+            if (r.get("seeds"), r.get("data")) != (m.get("seeds"), m.get("data")):
+                continue  # other seeds or data: not the same command
             success = 100 * np.asarray(table.seed_success(r), float)
             lines.append(f"  {path}: {success.mean():.1f} +- {success.std():.1f} % over {success.size} seeds "
                          f"({', '.join(f'{x:.0f}' for x in success)}; {r.get('device', '?')}, {r.get('date', '?')})")
