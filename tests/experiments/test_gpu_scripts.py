@@ -1,7 +1,9 @@
-"""experiments/gpu/offline_antmaze.sh rejects a bad plan before it spends any device time: each
-case below exits 2 with its message before the script's setup (wheel install, data) starts. The
-script runs from a copy of experiments/gpu in a temporary folder, with a `python3` that fails, so
-nothing is installed or written in the checkout."""
+"""The device-call scripts reject bad input before they spend any device time: a bad plan of
+experiments/gpu/offline_antmaze.sh, or an unknown INTEGRATOR in any script that sources
+physics.sh, exits 2 with its message before the script's setup (wheel install, data) starts; and
+physics.sh names the data file Python's `data generate` writes. Each script runs from a copy of
+experiments/gpu in a temporary folder, with a `python3` that fails, so nothing is installed or
+written in the checkout."""
 
 from __future__ import annotations
 
