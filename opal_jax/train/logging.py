@@ -50,8 +50,16 @@ def _append(path: str, rows: list[dict]) -> None:
             fields = next(csv.reader(f), [])
     else:
         fields = list(rows[0].keys())
+    known = len(fields)
     for r in rows:
         fields += [k for k in r if k not in fields]
+    if exists and len(fields) > known:  # a new column (e.g. eval/success_sampled): widen the header
+        with open(path, newline="") as f:
+            old = list(csv.DictReader(f))
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            w.writeheader()
+            w.writerows(old)
     with open(path, "a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         if not exists:

@@ -190,6 +190,25 @@ def test_check_settings_records_the_first_call_and_refuses_other_settings(tmp_pa
         check_settings(run_dir, {"lr": 0.01, "hidden": [64, 64], "new": 1}, name="s.json", hint="try X")
 
 
+def test_a_metric_that_appears_in_a_later_call_widens_the_csv_header(tmp_path):
+    """MetricsLogger appends to one CSV across calls; a column that is new in a later call (a run
+    evaluated with --eval-policy sample after mode evaluations) gets a header cell, the old rows
+    stay, blank in it."""
+    from opal_jax.train.logging import MetricsLogger
+
+    log = MetricsLogger(str(tmp_path), "m")
+    log.write([{"step": 10, "run": 0, "eval/success": 0.5}])
+    log.close()
+    log = MetricsLogger(str(tmp_path), "m", truncate_after=10)
+    log.write([{"step": 20, "run": 0, "eval/success_sampled": 0.25}, {"step": 30, "run": 0, "eval/success": 1.0}])
+    log.close()
+    path = tmp_path / "m_eval.csv"
+    assert path.read_text().splitlines()[0] == "step,run,eval/success,eval/success_sampled"
+    assert read_csv(str(path)) == [{"step": 10, "run": 0, "eval/success": 0.5},
+                                   {"step": 20, "run": 0, "eval/success_sampled": 0.25},
+                                   {"step": 30, "run": 0, "eval/success": 1.0}]
+
+
 def test_unstack():
     data, _ = toy.make_data()
     res = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1])
