@@ -143,6 +143,10 @@ class OfflineConfig:
     """evaluation episodes per seed (D4RL protocol: 100)."""
     eval_seed: int = 12345
     """key of the evaluation episodes (the same goals for every method and seed)."""
+    eval_policy: str = "mode"
+    """how the evaluated policy acts: 'mode' (the default; CQL+OPAL's task policy picks the mode of
+    z every c steps) or 'sample' (it draws z ~ pi_psi(z|s), as the paper's "Act" step reads; flat
+    policies sample their actions). Logged as eval/success_sampled, so a run's two curves stay apart."""
     log_every: int | None = None
     """updates per jitted chunk (training metrics averaged over it)."""
     run_dir: str | None = None
@@ -166,8 +170,8 @@ class OfflineConfig:
 
 # settings that do not enter the trained state: a run dir resumes under any of them (a larger
 # --num-updates continues the run)
-_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "save_dataset", "run_dir", "results_dir",
-                 "tag", "time_limit", "eval_reserve", "devices", "progress")
+_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "eval_policy", "save_dataset", "run_dir",
+                 "results_dir", "tag", "time_limit", "eval_reserve", "devices", "progress")
 # settings that change neither the trained state nor its evaluation: a finished run called again
 # under any of them is skipped (`finished_run`)
 _NOT_RESULTS = ("time_limit", "eval_reserve", "devices", "progress")
@@ -199,6 +203,8 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         raise ConfigError(f"--seeds repeat: {out.seeds}")
     if out.z_mode not in ("mean", "sample"):
         raise ConfigError(f"--z-mode must be 'mean' or 'sample', got {out.z_mode!r}")
+    if out.eval_policy not in EVAL_POLICIES:
+        raise ConfigError(f"--eval-policy must be one of {EVAL_POLICIES}, got {out.eval_policy!r}")
     if out.z_bound not in ("tanh", "none"):
         raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
     # the ant integrator for generated data and evaluation (None = Euler): the flag or the dataset's
@@ -223,6 +229,15 @@ def result_tag(cfg: OfflineConfig) -> str:
     if is_hierarchical(cfg.method) and cfg.latent_dim != 8:
         tag += f"_z{cfg.latent_dim}"
     return tag
+
+
+EVAL_POLICIES = ("mode", "sample")
+
+
+def eval_metric_suffix(eval_policy: str) -> str:
+    """'' for the mode (eval/success), '_sampled' for --eval-policy sample (eval/success_sampled):
+    a run evaluated both ways keeps the two curves apart in its eval CSV."""
+    return "" if eval_policy == "mode" else "_sampled"
 
 
 RL_STAGE_DIR = "offline"
@@ -449,7 +464,8 @@ def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: 
 
 @functools.lru_cache(maxsize=16)
 def _learner_fns(kind: str, lcfg, hp, z_scales: tuple[float, ...]):
-    """The four learner functions of `build_learner`, memoised on the setting: a resume or a
+    """The four learner functions of `build_learner` (`act(params, obs, key=None)` acts with the
+    policy's mode, or samples under a key), memoised on the setting: a resume or a
     repeated `run` in one process gets the same objects back, so train/loop's memoised jits
     (keyed on the step and init functions built from these) reuse their compilations."""
     from opal_jax.agents import bc, cql, iql
@@ -460,14 +476,20 @@ def _learner_fns(kind: str, lcfg, hp, z_scales: tuple[float, ...]):
         return (lambda key, i: cql.init(key, lcfg, hp.replace(action_scale=scales[i])),
                 lambda s, b, k: cql.update(s, b, k, lcfg),
                 lambda s: (s.actor_params, s.hparams.action_scale),
-                lambda p, o: cql.policy(actor, p[0], o, p[1]).mode())
+                lambda p, o, k=None: _mode_or_sample(cql.policy(actor, p[0], o, p[1]), k))
     if kind == "iql":
         actor, _, _ = iql.networks(lcfg)
         return (lambda key, i: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
-                lambda s: s.actor_params, lambda p, o: jnp.clip(actor.apply(p, o).mode(), -1.0, 1.0))
+                lambda s: s.actor_params, lambda p, o, k=None: jnp.clip(_mode_or_sample(actor.apply(p, o), k), -1.0, 1.0))
     net = bc.policy_net(lcfg)
     return (lambda key, i: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
-            lambda s: s.params, lambda p, o: net.apply(p, o).mode())
+            lambda s: s.params, lambda p, o, k=None: jnp.clip(_mode_or_sample(net.apply(p, o), k), -1.0, 1.0))
+
+
+def _mode_or_sample(dist, key):
+    """The policy's action: its mode when `key` is None (how every policy is evaluated by default),
+    else a draw from it (--eval-policy sample)."""
+    return dist.mode() if key is None else dist.sample(key)
 
 
 @functools.lru_cache(maxsize=16)
@@ -520,11 +542,12 @@ def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
     params_stacked = actor params (flat) or HierarchicalParams(task, primitive) (cql_opal)."""
     from opal_jax.envs.registry import parse_name
 
-    return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config, cfg.integrator)
+    return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config, cfg.integrator,
+                      cfg.eval_policy == "sample")
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None):
+def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None, sample: bool = False):
     """`make_evaluator`, memoised on (env, episodes, act, primitive config): `act` comes from
     `_learner_fns`, so the same setting gets the same jitted evaluator back."""
     from opal_jax.envs import eval as ev
@@ -538,26 +561,27 @@ def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str |
 
         # the primitive policy acts with its mode: the stochasticity of the task policy is in z
         decode = lambda p, o, z, k: opal.primitive_action({"decoder": p}, prim_config, o, z, None)
-        policy = hierarchical_policy(lambda p, o, k: act(p, o), decode, prim_config.c)
+        policy = hierarchical_policy(lambda p, o, k: act(p, o, k if sample else None), decode, prim_config.c)
         run = ev.make_evaluator(env, policy, E, init_carry=policy.init(prim_config.latent_dim), num_trajectories=E)
     else:
-        run = ev.make_evaluator(env, lambda p, o, k: act(p, o), E, num_trajectories=E)
+        run = ev.make_evaluator(env, lambda p, o, k: act(p, o, k if sample else None), E, num_trajectories=E)
     return jax.jit(jax.vmap(run, in_axes=(0, None))), env
 
 
 # --------------------------------------------------------------------------- plots
 
-def success_curves(eval_csv: str, eval_log: dict, n: int) -> dict:
+def success_curves(eval_csv: str, eval_log: dict, n: int, key: str = "eval/success") -> dict:
     """{step: [...], success: [[run 0 over steps], ...]} from every evaluation of the run: the
-    trainer's eval CSV (all calls, also those a time limit cut short) and this call's `eval_log`
-    ({step: evaluator output}), which wins where both have a step."""
+    trainer's eval CSV (all calls, also those a time limit cut short; its column `key`, which
+    `eval_metric_suffix` tells apart by --eval-policy) and this call's `eval_log` ({step:
+    evaluator output}), which wins where both have a step."""
     from opal_jax.train.logging import read_csv
 
     by_step: dict[int, list[float]] = {}
     if os.path.exists(eval_csv):
         for r in read_csv(eval_csv):
-            if "eval/success" in r and 0 <= int(r["run"]) < n:
-                by_step.setdefault(int(r["step"]), [float("nan")] * n)[int(r["run"])] = float(r["eval/success"])
+            if r.get(key) not in (None, "") and 0 <= int(r["run"]) < n:
+                by_step.setdefault(int(r["step"]), [float("nan")] * n)[int(r["run"])] = float(r[key])
     for step, out in eval_log.items():
         by_step[int(step)] = [float(np.mean(out["success"][i])) for i in range(n)]
     steps = sorted(by_step)
@@ -695,14 +719,15 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     eval_log: dict[int, dict] = {}
     eval_seconds: list[float] = []
     eval_key = jax.random.PRNGKey(cfg.eval_seed)
+    sfx = eval_metric_suffix(cfg.eval_policy)
 
     def eval_fn(state, step):
         t = time.time()
         out = jax.device_get(evaluate(eval_params(state), jax.random.fold_in(eval_key, 0)))
         eval_log[int(step)] = out
         eval_seconds.append(time.time() - t)
-        return {"success": np.asarray(out["success"], float).mean(-1),
-                "final_distance": np.asarray(out["final_distance"]).mean(-1)}
+        return {f"success{sfx}": np.asarray(out["success"], float).mean(-1),
+                f"final_distance{sfx}": np.asarray(out["final_distance"]).mean(-1)}
 
     tc = TrainConfig(num_steps=int(cfg.num_updates), log_every=min(int(cfg.log_every), int(cfg.num_updates)),
                      checkpoint_every=int(cfg.eval_every), eval_every=int(cfg.eval_every),
@@ -716,7 +741,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     timings["eval_s_each"] = eval_seconds
     timings["updates_per_s_per_seed"] = res.steps_per_second
 
-    curves = success_curves(os.path.join(run_dir, "offline", f"{cfg.method}_eval.csv"), eval_log, n)
+    curves = success_curves(os.path.join(run_dir, "offline", f"{cfg.method}_eval.csv"), eval_log, n,
+                            key=f"eval/success{sfx}")
     steps_eval = curves["step"]
     final = eval_log[max(eval_log)]
     final_success = [float(np.mean(final["success"][i])) for i in range(n)]
@@ -759,7 +785,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
         "wall_clock_s": wall, "timings": timings, "device": device_name(),
         "data": data_meta, "integrator": integrator_label(cfg.env, cfg.integrator),
-        "eval_episodes": int(cfg.eval_episodes), "plots": [curve_png, heat_png],
+        "eval_episodes": int(cfg.eval_episodes), "eval_policy": cfg.eval_policy, "plots": [curve_png, heat_png],
         "run_dir": run_dir, "date": utc_now(),
         **extra,
     }

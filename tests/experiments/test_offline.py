@@ -141,6 +141,11 @@ def test_success_curves_merge_earlier_calls_from_the_eval_csv(tmp_path):
     assert out["step"] == [10, 20, 30]
     assert out["success"] == [[0.0, 0.5, 1.0], [0.5, 1.0, 0.0]]  # this call's step 20 wins over the CSV's
     assert success_curves(str(tmp_path / "missing.csv"), this_call, 2)["step"] == [20, 30]
+    # a run evaluated both ways: each curve reads its own column, blanks (the other policy's rows) skipped
+    both = tmp_path / "both_eval.csv"
+    both.write_text("step,run,eval/success,eval/success_sampled\n10,0,0.5,\n10,1,0.25,\n20,0,,1.0\n20,1,,0.75\n")
+    assert success_curves(str(both), {}, 2) == {"step": [10], "success": [[0.5], [0.25]]}
+    assert success_curves(str(both), {}, 2, key="eval/success_sampled") == {"step": [20], "success": [[1.0], [0.75]]}
 
 
 def test_table_last_k_averages_each_seeds_last_evaluations(tmp_path):
@@ -240,6 +245,18 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsy
     assert offline.finished_run(offline.parse_args(argv[1:]))[1] == done
     assert offline.finished_run(offline.parse_args([*argv[1:], "--eval-episodes", "4"])) is None  # evaluates again
     assert offline.finished_run(offline.parse_args([*argv[1:], "--num-updates", "50"])) is None  # trains on
+    # the finished run evaluated again with sampled actions, into another results dir: one curve
+    # point (the mode's evaluations in the CSV are not mixed in), nothing trained, the CSV untouched
+    csv = tmp_path / "runs" / "bc" / "offline" / "bc_eval.csv"
+    before = csv.read_text()
+    res2 = str(tmp_path / "results_sampled")
+    assert offline.finished_run(offline.parse_args([*argv[1:], "--eval-policy", "sample"])) is None
+    assert cli([*argv, "--eval-policy", "sample", "--results-dir", res2]) == 0
+    again = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "bc.json")))
+    assert again["eval_policy"] == "sample" and again["config"]["eval_policy"] == "sample"
+    assert again["updates_done"] == 40 and again["curves"]["step"] == [40]
+    assert csv.read_text() == before
+    assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done
     # another training setting under the same tag is refused, not resumed; the results stay
     assert cli([*argv, "--num-updates", "50", "--actor-lr", "0.01"]) == 2
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done
@@ -342,6 +359,29 @@ def test_cql_opal_seed_with_its_own_bound_in_a_vmap_equals_its_solo_run():
     np.testing.assert_allclose(a_many[1], act_s(params_of_s(solo), obs), rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(a_many[1]))) <= 1.0 and float(jnp.max(jnp.abs(a_many[0]))) <= 4.0
     assert float(jnp.max(jnp.abs(a_many[0]))) > 1.0  # seed 0's box really is wider
+
+
+@pytest.mark.parametrize("method,latent", [("cql_opal", True), ("cql", False), ("iql", False), ("bc", False)])
+def test_act_takes_the_mode_without_a_key_and_samples_in_the_box_with_one(method, latent):
+    """--eval-policy sample: `act(params, obs, key)` draws from the policy (reproducibly under a
+    key, spread around the mode), inside the action box (the latent bound 3 for CQL+OPAL, [-1, 1]
+    for raw actions); without a key it is the mode, as every default evaluation acts."""
+    import jax.numpy as jnp
+
+    cfg = offline.resolve(offline.parse_args(["--method", method, "--actor-hidden", "8", "--critic-hidden", "8",
+                                              "--batch-size", "16", "--latent-dim", "2"]))
+    init, _, params_of, act, _, _ = offline.build_learner(cfg, 3, 2, latent=latent, z_scales=[3.0])
+    params = params_of(init(jax.random.PRNGKey(0), 0))
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(2000, 3)), jnp.float32)
+    mode = np.asarray(act(params, obs))
+    k = jax.random.PRNGKey(1)
+    drawn = np.asarray(jax.vmap(lambda o, kk: act(params, o, kk))(obs, jax.random.split(k, obs.shape[0])))
+    again = np.asarray(jax.vmap(lambda o, kk: act(params, o, kk))(obs, jax.random.split(k, obs.shape[0])))
+    np.testing.assert_array_equal(drawn, again)
+    bound = 3.0 if latent else 1.0
+    assert np.abs(drawn).max() <= bound + 1e-5 and np.abs(mode).max() <= bound + 1e-5
+    assert np.abs(drawn - mode).mean() > 0.05  # really drawn (a fresh policy's std is ~1)
+    assert np.abs(np.mean(drawn - mode)) < 0.1 * bound  # around the mode, not off to one side
 
 
 def test_the_same_setting_builds_the_same_functions_so_a_resume_reuses_its_compilation():
