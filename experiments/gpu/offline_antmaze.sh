@@ -24,6 +24,9 @@
 # INTEGRATOR=RK4 collects and evaluates with D4RL's integrator instead of ours (Euler): data in
 # data/<env>-RK4.hdf5, run dirs under runs/gpu/<env>-RK4, and every PLAN item needs a TAG
 # (INTEGRATOR=Euler is the default, as if unset; experiments/gpu/physics.sh).
+# EVAL_AGAIN="FLAGS" (e.g. "--eval-policy sample"): after the plan, each item's latest checkpoint is
+# evaluated again with those `offline` flags, into runs/gpu/results_again (nothing is trained;
+# ~1 min an item, mostly loading, relabelling and compiling): keep time for it out of CALL_BUDGET.
 # A PLAN item METHOD:rest gets what is left of CALL_BUDGET (seconds, counted from the call's
 # start, data and pretraining included, less 70 s of margin): so one call can generate data,
 # pretrain and train for as long as the call allows, e.g. with `timeout 588` around it,
@@ -88,7 +91,21 @@ for mt in $PLAN; do
     --no-progress >> "runs/gpu/logs/${ENV}_$tag.log" 2>&1
   grep -E "^\[" "runs/gpu/logs/${ENV}_$tag.log" | tail -3
 done
-tar czf "$OUT/results.tgz" runs/gpu/results runs/gpu/logs
+if [ -n "${EVAL_AGAIN:-}" ]; then  # each item's latest checkpoint evaluated again with these flags
+  for mt in $PLAN; do
+    m=${mt%%:*}; tag=$m; X=""
+    if [ "${m#*=}" != "$m" ]; then tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"; fi
+    case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
+    n=$(python3 -c "import json; print(json.load(open('runs/gpu/results/$ENV/$tag.json'))['updates_done'])" 2>/dev/null) \
+      || { echo "$tag: no results to evaluate again"; continue; }
+    echo "[$(since) s] $tag: its step $n evaluated again with $EVAL_AGAIN"
+    python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 $P $X --num-updates "$n" \
+      --eval-every ${EVAL_EVERY:-50000} $EVAL_AGAIN --results-dir runs/gpu/results_again --run-dir "$RUNS" --no-progress \
+      >> "runs/gpu/logs/${ENV}_${tag}_again.log" 2>&1
+    grep -E "^\[offline\] $ENV" "runs/gpu/logs/${ENV}_${tag}_again.log" | tail -1
+  done
+fi
+tar czf "$OUT/results.tgz" runs/gpu/results* runs/gpu/logs
 find "$RUNS" -name "*.csv" -print0 | tar czf "$OUT/csv.tgz" --null -T -
 P=$RUNS/cql_opal/pretrain/primitives/seed_0
 [ -d "$P" ] && [ ! -f "$OUT/primitives_seed0.tgz" ] && tar czf "$OUT/primitives_seed0.tgz" "$P"
