@@ -40,12 +40,14 @@ for arm in ${ARMS:-preset nomax z2 w20 zs1 zsample}; do
   esac
 done
 $PY - "$ENV" <<'PYEOF'
-import csv, glob, json, os, shutil, sys
+import glob, json, os, shutil, sys
 
 import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+
+from opal_jax.train.logging import thin_csv
 
 env = sys.argv[1]
 out = f"results/{env}/c1ab"
@@ -54,13 +56,7 @@ fig, ax = plt.subplots(figsize=(6.4, 4))
 for path in sorted(glob.glob(f"runs/c1/results/{env}/c1_*.json")):
     tag = os.path.basename(path)[:-5]
     shutil.copy(path, out)
-    rows = list(csv.DictReader(open(f"runs/c1/{env}/{tag}/offline/cql_opal_c1.csv")))
-    last = max(int(r["step"]) for r in rows)
-    keep = [r for r in rows if int(r["step"]) % 1000 == 0 or int(r["step"]) == last]
-    with open(f"{out}/{tag}_train_every1k.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        w.writeheader()
-        w.writerows(keep)
+    keep = thin_csv(f"runs/c1/{env}/{tag}/offline/cql_opal_c1.csv", f"{out}/{tag}_train_every1k.csv", 1000)
     steps = sorted({int(r["step"]) for r in keep})
     q = np.array([[float(r["q_data"]) for r in keep if int(r["step"]) == s] for s in steps])
     line, = ax.plot(steps, q.mean(1), label=tag[3:] + f" ({100 * np.mean(json.load(open(path))['final_success']):.0f} %)")

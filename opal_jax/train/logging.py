@@ -86,6 +86,27 @@ def read_csv(path: str) -> list[dict]:
         return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
 
 
+def thin_csv(src: str, dst: str, every: int) -> list[dict]:
+    """Copy the training CSV `src` to `dst` keeping the rows whose step is a multiple of `every`
+    and those of its last step (the size to commit beside a results file: a 1e6-update run logs a
+    row per seed every 1k updates); returns the rows kept, as `csv.DictReader` gives them."""
+    if every < 1:
+        raise ValueError(f"every={every} must be >= 1")
+    with open(src, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames or [], list(reader)
+    if not rows:
+        raise ValueError(f"{src} holds no rows")
+    last = max(int(float(r["step"])) for r in rows)
+    keep = [r for r in rows if int(float(r["step"])) % every == 0 or int(float(r["step"])) == last]
+    os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
+    with open(dst, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(keep)
+    return keep
+
+
 def write_text(path: str, text: str) -> None:
     """Write `text` to `path`, creating its folder (the `--out FILE` of the CLI reports)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -209,6 +209,20 @@ def test_a_metric_that_appears_in_a_later_call_widens_the_csv_header(tmp_path):
                                    {"step": 30, "run": 0, "eval/success": 1.0}]
 
 
+def test_thin_csv_keeps_every_kth_step_and_the_last_for_each_run(tmp_path):
+    from opal_jax.train.logging import thin_csv
+
+    src = tmp_path / "m.csv"
+    src.write_text("step,run,loss\n" + "".join(f"{s},{r},{s + r}\n" for s in range(1000, 8001, 1000) for r in (0, 1))
+                   + "8500,0,1\n8500,1,2\n")
+    kept = thin_csv(str(src), str(tmp_path / "out" / "m_every3k.csv"), 3000)
+    assert [(int(r["step"]), int(r["run"])) for r in kept] == [(3000, 0), (3000, 1), (6000, 0), (6000, 1),
+                                                                (8500, 0), (8500, 1)]
+    assert read_csv(str(tmp_path / "out" / "m_every3k.csv"))[0] == {"step": 3000, "run": 0, "loss": 3000}
+    with pytest.raises(ValueError, match="every=0"):
+        thin_csv(str(src), str(tmp_path / "x.csv"), 0)
+
+
 def test_unstack():
     data, _ = toy.make_data()
     res = train(toy.init_fn, toy.step_fn, data, CFG, seeds=[0, 1])
