@@ -483,7 +483,7 @@ def _learner_fns(kind: str, lcfg, hp, z_scales: tuple[float, ...]):
                 lambda s: s.actor_params, lambda p, o, k=None: jnp.clip(_mode_or_sample(actor.apply(p, o), k), -1.0, 1.0))
     net = bc.policy_net(lcfg)
     return (lambda key, i: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
-            lambda s: s.params, lambda p, o, k=None: jnp.clip(_mode_or_sample(net.apply(p, o), k), -1.0, 1.0))
+            lambda s: s.params, lambda p, o, k=None: _mode_or_sample(net.apply(p, o), k))
 
 
 def _mode_or_sample(dist, key):
