@@ -56,10 +56,7 @@ def _append(path: str, rows: list[dict]) -> None:
     if exists and len(fields) > known:  # a new column (e.g. eval/success_sampled): widen the header
         with open(path, newline="") as f:
             old = list(csv.DictReader(f))
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            w.writerows(old)
+        _write_csv(path, fields, old)
     with open(path, "a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         if not exists:
@@ -74,11 +71,16 @@ def _truncate(path: str, after_step: int) -> None:
         rows = list(csv.DictReader(f))
         fields = rows[0].keys() if rows else []
     keep = [r for r in rows if float(r["step"]) <= after_step]
+    _write_csv(path, list(fields), keep)
+
+
+def _write_csv(path: str, fields: list[str], rows: list[dict]) -> None:
+    """(Over)write `path` with a header and `rows`; no rows leave it empty (no header either)."""
     with open(path, "w", newline="") as f:
-        if keep:
-            w = csv.DictWriter(f, fieldnames=list(fields))
+        if rows:
+            w = csv.DictWriter(f, fieldnames=fields)
             w.writeheader()
-            w.writerows(keep)
+            w.writerows(rows)
 
 
 def read_csv(path: str) -> list[dict]:
@@ -100,10 +102,7 @@ def thin_csv(src: str, dst: str, every: int) -> list[dict]:
     last = max(int(float(r["step"])) for r in rows)
     keep = [r for r in rows if int(float(r["step"])) % every == 0 or int(float(r["step"])) == last]
     os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
-    with open(dst, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(keep)
+    _write_csv(dst, list(fields), keep)
     return keep
 
 
