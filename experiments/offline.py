@@ -580,7 +580,7 @@ def success_curves(eval_csv: str, eval_log: dict, n: int, key: str = "eval/succe
     by_step: dict[int, list[float]] = {}
     if os.path.exists(eval_csv):
         for r in read_csv(eval_csv):
-            if r.get(key) not in (None, "") and 0 <= int(r["run"]) < n:
+            if key in r and 0 <= int(r["run"]) < n:  # read_csv drops blank cells: the other policy's rows
                 by_step.setdefault(int(r["step"]), [float("nan")] * n)[int(r["run"])] = float(r[key])
     for step, out in eval_log.items():
         by_step[int(step)] = [float(np.mean(out["success"][i])) for i in range(n)]
