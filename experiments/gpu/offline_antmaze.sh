@@ -74,34 +74,35 @@ elif [ -n "${PRETRAIN:-}" ]; then
   tar czf "$OUT/primitives_seed0.tgz" "$OPAL_DIR/primitives/seed_0" "$OPAL_DIR"/*.csv "$OPAL_DIR"/*.json
 fi
 echo "primitives ready after $(since) s"
-for mt in $PLAN; do
-  m=${mt%%:*}; t=${mt##*:}; tag=$m; X=""
+plan_item() {  # a PLAN item -> m (method), tag, X (its --tag and $ARGS_<TAG>), and OFFLINE: the
+  local P=""    # `offline` flags every call of the item shares
+  m=${1%%:*}; tag=$m; X=""
   if [ "${m#*=}" != "$m" ]; then  # TAG=METHOD: a variant with its own results file, flags from $ARGS_<TAG>
-    tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"
+    tag=${m%%=*}; m=${m#*=}; local V="ARGS_$tag"; X="--tag $tag ${!V:-}"
   fi
+  case $m in cql_opal) P=$PRIM_ARGS;; esac
+  OFFLINE=(--env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 $P $X --run-dir "$RUNS" --no-progress)
+}
+for mt in $PLAN; do
+  plan_item "$mt"; t=${mt##*:}
   if [ "$t" = rest ]; then  # what is left of CALL_BUDGET, less 70 s for the kill margin and the tarballs
     t=$(( CALL_BUDGET - $(since) - 70 ))
     [ "$t" -ge 60 ] || { echo "[$(since) s] $tag: only $t s left of CALL_BUDGET=$CALL_BUDGET; not started"; continue; }
   fi
   case $m in bc) N=100000;; *) N=1000000;; esac
-  case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
   echo "[$(since) s] $tag: offline --method $m $X (limit $t s)"
-  timeout $(( t + 60 )) python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 \
-    $P $X --num-updates $N --eval-every ${EVAL_EVERY:-50000} --time-limit "$t" --results-dir runs/gpu/results --run-dir "$RUNS" \
-    --no-progress >> "runs/gpu/logs/${ENV}_$tag.log" 2>&1
+  timeout $(( t + 60 )) python3 -m opal_jax offline "${OFFLINE[@]}" --num-updates $N --eval-every ${EVAL_EVERY:-50000} \
+    --time-limit "$t" --results-dir runs/gpu/results >> "runs/gpu/logs/${ENV}_$tag.log" 2>&1
   grep -E "^\[" "runs/gpu/logs/${ENV}_$tag.log" | tail -3
 done
 if [ -n "${EVAL_AGAIN:-}" ]; then  # each item's latest checkpoint evaluated again with these flags
   for mt in $PLAN; do
-    m=${mt%%:*}; tag=$m; X=""
-    if [ "${m#*=}" != "$m" ]; then tag=${m%%=*}; m=${m#*=}; V="ARGS_$tag"; X="--tag $tag ${!V:-}"; fi
-    case $m in cql_opal) P=$PRIM_ARGS;; *) P="";; esac
+    plan_item "$mt"
     n=$(python3 -c "import json; print(json.load(open('runs/gpu/results/$ENV/$tag.json'))['updates_done'])" 2>/dev/null) \
       || { echo "$tag: no results to evaluate again"; continue; }
     echo "[$(since) s] $tag: its step $n evaluated again with $EVAL_AGAIN"
-    python3 -m opal_jax offline --env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 $P $X --num-updates "$n" \
-      --eval-every ${EVAL_EVERY:-50000} $EVAL_AGAIN --results-dir runs/gpu/results_again --run-dir "$RUNS" --no-progress \
-      >> "runs/gpu/logs/${ENV}_${tag}_again.log" 2>&1
+    python3 -m opal_jax offline "${OFFLINE[@]}" --num-updates "$n" --eval-every ${EVAL_EVERY:-50000} $EVAL_AGAIN \
+      --results-dir runs/gpu/results_again >> "runs/gpu/logs/${ENV}_${tag}_again.log" 2>&1
     grep -E "^\[offline\] $ENV" "runs/gpu/logs/${ENV}_${tag}_again.log" | tail -1
   done
 fi
