@@ -3,7 +3,10 @@ experiments/gpu/offline_antmaze.sh, or an unknown INTEGRATOR in any script that 
 physics.sh, exits 2 with its message before the script's setup (wheel install, data) starts; and
 physics.sh names the data file Python's `data generate` writes. Each script runs from a copy of
 experiments/gpu in a temporary folder, with a `python3` that fails, so nothing is installed or
-written in the checkout."""
+written in the checkout. The plan's loops of offline_antmaze.sh run with a `python3` that records
+each call and writes the files the next step reads: the flags each item gets (its tag, $ARGS_<TAG>,
+the primitives, `rest`'s seconds), EVAL_AGAIN's calls, and a second call that finds data and
+primitives in place."""
 
 from __future__ import annotations
 
@@ -94,3 +97,132 @@ def test_shell_data_file_is_the_python_default(integrator):
                          text=True, timeout=30, check=True).stdout.split()
     assert out[0] == default_dataset_path("antmaze-large-diverse", integrator or None)
     assert out[1] == ("runs/gpu/antmaze-large-diverse-RK4" if integrator == "RK4" else "runs/gpu/antmaze-large-diverse")
+
+
+# ----------------------------------------------------------------------------- the plan's loops
+# A `python3` that records each call (argv, one JSON line) and plays the part of each command the
+# script runs: pip and the wheel import succeed; `data generate` and `pretrain` write their files;
+# `offline` writes a results file with `updates_done` 1234 and prints the line the script greps;
+# any other `-c` code runs in this interpreter (the script reads updates_done with one).
+_RECORDER = r'''#!{python}
+import json, os, sys
+argv = sys.argv[1:]
+with open(os.environ["STUB_LOG"], "a") as f:
+    f.write(json.dumps(argv) + "\n")
+def flag(name):
+    return argv[argv.index(name) + 1]
+if argv[:2] == ["-m", "pip"] or (argv[0] == "-c" and argv[1].startswith("import mujoco")):
+    sys.exit(0)
+if argv[0] == "-c":
+    exec(argv[1])
+    sys.exit(0)
+cmd = argv[2:4] if argv[2] == "data" else argv[2:3]
+if cmd == ["data", "generate"]:
+    open(flag("--out"), "w").close()
+elif cmd == ["pretrain"]:
+    run = flag("--run-dir")
+    os.makedirs(os.path.join(run, "primitives", "seed_0"))
+    for name in ("summary.json", "primitives/seed_0/config.json"):
+        with open(os.path.join(run, name), "w") as f:
+            json.dump({{"steps_done": 1000}}, f)
+    open(os.path.join(run, "pretrain_train.csv"), "w").close()
+elif cmd == ["offline"]:
+    env, name = flag("--env"), flag("--tag") if "--tag" in argv else flag("--method")
+    res = os.path.join(flag("--results-dir"), env)
+    os.makedirs(res, exist_ok=True)
+    with open(os.path.join(res, name + ".json"), "w") as f:
+        json.dump({{"updates_done": 1234}}, f)
+    os.makedirs(os.path.join(flag("--run-dir"), name), exist_ok=True)
+    open(os.path.join(flag("--run-dir"), name, "train.csv"), "w").close()
+    print(f"[offline] {{env}} {{name}}: success 1.0 +- 0.0%")
+else:
+    sys.exit(f"stub: unexpected call {{argv}}")
+'''
+
+
+def run_recorded(tmp_path, plan: str, **env: str) -> tuple[subprocess.CompletedProcess, list[list[str]]]:
+    """Run offline_antmaze.sh in tmp_path (reused across calls, like a warm machine) with the
+    recorder for `python3` and a stub `nvidia-smi`; returns the process and the recorded argvs."""
+    import sys
+
+    if not (tmp_path / "experiments").exists():
+        shutil.copytree(os.path.join(ROOT, "experiments", "gpu"), tmp_path / "experiments" / "gpu")
+        stub = tmp_path / "stub"
+        stub.mkdir()
+        (stub / "python3").write_text(_RECORDER.format(python=sys.executable))
+        (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'Stub GPU, 1 MiB'\n")
+        for f in ("python3", "nvidia-smi"):
+            (stub / f).chmod(0o755)
+    log = tmp_path / "calls.jsonl"
+    log.unlink(missing_ok=True)
+    full = {k: v for k, v in os.environ.items()
+            if k not in ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRETRAIN_SEEDS", "PRIMITIVES", "EVAL_AGAIN",
+                         "EVAL_EVERY", "OUT", "JAX_COMPILATION_CACHE_DIR")}
+    full.update(env, PATH=f"{tmp_path / 'stub'}:{os.environ.get('PATH', '/usr/bin:/bin')}",
+                OUT=str(tmp_path / "out"), STUB_LOG=str(log))
+    proc = subprocess.run(["bash", "experiments/gpu/offline_antmaze.sh", "antmaze-medium-diverse", plan],
+                          cwd=tmp_path, env=full, capture_output=True, text=True, timeout=120)
+    calls = [__import__("json").loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    return proc, calls
+
+
+def _offline_calls(calls):
+    return [c for c in calls if c[:3] == ["-m", "opal_jax", "offline"]]
+
+
+def _value(argv, name):
+    return argv[argv.index(name) + 1]
+
+
+_PER_CALL = ("--num-updates", "--time-limit", "--results-dir", "--eval-policy", "--eval-every")
+
+
+def _without(argv, flags):
+    """argv less the given flags and their values."""
+    return [x for i, x in enumerate(argv) if x not in flags and (i == 0 or argv[i - 1] not in flags)]
+
+
+def test_plan_loop_builds_each_items_flags_and_eval_again_reevaluates(tmp_path):
+    """One call: data, pretraining (one set), a tagged cql_opal item with its $ARGS_<TAG> and the
+    primitives, a flat cql item on `rest`, then EVAL_AGAIN evaluates each item's saved step again."""
+    proc, calls = run_recorded(
+        tmp_path, "cql_opal_x=cql_opal:100 cql:rest", CALL_BUDGET="400", PRETRAIN="50:1000", PRETRAIN_SEEDS="0",
+        ARGS_cql_opal_x="--cql-weight 5 --lagrange false", EVAL_AGAIN="--eval-policy sample", EVAL_EVERY="7000")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    data = [c for c in calls if c[2:4] == ["data", "generate"]]
+    assert len(data) == 1 and _value(data[0], "--out") == "data/antmaze-medium-diverse.hdf5"
+    pre = [c for c in calls if c[2:3] == ["pretrain"]]
+    assert len(pre) == 1
+    assert (_value(pre[0], "--seeds"), _value(pre[0], "--num-updates"), _value(pre[0], "--time-limit")) == ("0", "1000", "50")
+
+    off = _offline_calls(calls)
+    assert len(off) == 4  # two trained, two evaluated again
+    opal, flat, opal_again, flat_again = off
+    assert _value(opal, "--method") == "cql_opal" and _value(opal, "--tag") == "cql_opal_x"
+    assert _value(opal, "--cql-weight") == "5" and _value(opal, "--lagrange") == "false"
+    assert _value(opal, "--primitives") == "runs/gpu/antmaze-medium-diverse/opal/primitives/seed_0"
+    assert _value(opal, "--time-limit") == "100" and _value(opal, "--num-updates") == "1000000"
+    assert _value(opal, "--eval-every") == "7000" and _value(opal, "--results-dir") == "runs/gpu/results"
+    assert _value(flat, "--method") == "cql" and "--tag" not in flat and "--primitives" not in flat
+    assert 300 <= int(_value(flat, "--time-limit")) <= 330  # rest: 400 - elapsed - 70
+    for again, trained in ((opal_again, opal), (flat_again, flat)):
+        assert _value(again, "--num-updates") == "1234"  # the results file's updates_done
+        assert _value(again, "--eval-policy") == "sample" and "--time-limit" not in again
+        assert _value(again, "--results-dir") == "runs/gpu/results_again"
+        # the same run (method, tag, flags, primitives, run dir) as the item it evaluates again
+        assert _without(again, _PER_CALL) == _without(trained, _PER_CALL)
+    assert "cql_opal_x: its step 1234 evaluated again with --eval-policy sample" in proc.stdout
+    assert {"results.tgz", "csv.tgz", "primitives_seed0.tgz", "card.txt"} <= set(os.listdir(tmp_path / "out"))
+
+    # the same call again (a warm machine): data and pretraining are there, so only the plan runs
+    proc, calls = run_recorded(tmp_path, "cql_opal_x=cql_opal:100", PRETRAIN="50:1000", PRETRAIN_SEEDS="0")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert not [c for c in calls if c[2:3] in (["data"], ["pretrain"])]
+    assert len(_offline_calls(calls)) == 1
+
+
+def test_rest_with_too_little_budget_left_is_skipped(tmp_path):
+    proc, calls = run_recorded(tmp_path, "cql:rest", CALL_BUDGET="100")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "cql: only" in proc.stdout and "not started" in proc.stdout
+    assert not _offline_calls(calls)
