@@ -10,6 +10,8 @@
   pretraining data (few-shot imitation).
 * `flat_transitions` -> the usual (s, a, r, s', done) of flat offline RL: the same code at c = 1
   with the dataset's action in place of z.
+* `behaviour_returns` -> each row's discounted return-to-go under the shaped reward: the
+  behaviour's value, against which a run's Q on the data is read (the results' `critic_check`).
 
 All three share one set of windows (`high_level_starts`): every window inside an episode whose
 successor state s_c is known, plus every window that runs into a terminal. Windows ending at a
@@ -147,6 +149,29 @@ def flat_transitions(dataset: Dataset) -> Transitions:
     return Transitions(observations=dataset.observations[rows], actions=dataset.actions[rows],
                        rewards=dataset.rewards[rows].astype(np.float32), next_observations=w.next_obs,
                        dones=w.dones, discount_sum=np.ones(rows.shape, np.float32))
+
+
+def behaviour_returns(dataset: Dataset, gamma: float, reward_scale: float = 1.0, reward_shift: float = 0.0,
+                      rows: np.ndarray | None = None) -> np.ndarray:
+    """Each row's discounted return-to-go under the data's own actions, the Monte-Carlo value of the
+    behaviour that a conservative critic's Q on the data's actions is read against: per step the
+    shaped reward `scale * r + shift`; nothing after a terminal; at a time-out (or the file's last
+    row) the rest is `shift / (1 - gamma)`, the return of a reward of 0 forever (no success past
+    the recording). A latent window's return from its first row is the same number, since its
+    reward and gamma^c compose to the per-step sum. `rows` picks rows (e.g. `high_level_starts`);
+    returns float64 of their shape."""
+    if not 0.0 < gamma < 1.0:
+        raise ConfigError(f"gamma must be in (0, 1) for a return bootstrapped at time-outs, got {gamma}")
+    shaped = reward_scale * dataset.rewards.astype(np.float64) + reward_shift
+    tail = reward_shift / (1.0 - gamma)
+    out = np.empty(len(dataset), np.float64)
+    for start, end in zip(dataset.episode_starts.tolist(), dataset.episode_ends.tolist(), strict=True):
+        acc = 0.0 if dataset.terminals[end - 1] else tail
+        seg = shaped[start:end].tolist()
+        for i in range(end - start - 1, -1, -1):
+            acc = seg[i] + gamma * acc
+            out[start + i] = acc
+    return out if rows is None else out[np.asarray(rows)]
 
 
 # ----------------------------------------------------------------------------- encoding

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from opal_jax.data.dataset import Dataset
-from opal_jax.data.relabel import flat_transitions, label_windows, relabel, relabel_high_level
+from opal_jax.data.relabel import (
+    behaviour_returns,
+    flat_transitions,
+    high_level_starts,
+    label_windows,
+    relabel,
+    relabel_high_level,
+)
 from opal_jax.errors import ConfigError
 
 C, GAMMA = 3, 0.9
@@ -148,3 +155,53 @@ def test_label_windows_are_every_full_window_or_a_fixed_subset():
     np.testing.assert_allclose(sub_z, z[rows], rtol=1e-5, atol=1e-6)
     with pytest.raises(ConfigError):
         label_windows(toy_encoder, ds, C, num_windows=-1)
+
+
+def _one_episode(length: int, terminal: bool, reward_at_end: float) -> Dataset:
+    r = np.zeros(length, np.float32)
+    r[-1] = reward_at_end
+    flags = np.zeros(length, bool)
+    flags[-1] = True
+    return Dataset.from_arrays(np.zeros((length, 2), np.float32), np.zeros((length, 1), np.float32), r,
+                               terminals=flags if terminal else None, timeouts=None if terminal else flags)
+
+
+def test_behaviour_returns_known_answers():
+    g = 0.99
+    # no reward and a time-out: r - 1 sits at its fixed point -1 / (1 - gamma) on every row
+    np.testing.assert_allclose(behaviour_returns(_one_episode(50, False, 0.0), g, 1.0, -1.0), -100.0, rtol=1e-12)
+    # the goal at the terminal row T - 1: r - 1 pays -1 per step before it and 0 there
+    T = 30
+    n = T - 1 - np.arange(T)  # steps left before the goal
+    np.testing.assert_allclose(behaviour_returns(_one_episode(T, True, 1.0), g, 1.0, -1.0), -(1 - g ** n) / (1 - g),
+                               rtol=1e-12, atol=1e-12)
+    # 10 r - 5: -5 per step, +5 at the goal
+    np.testing.assert_allclose(behaviour_returns(_one_episode(T, True, 1.0), g, 10.0, -5.0),
+                               -5 * (1 - g ** n) / (1 - g) + 5 * g ** n, rtol=1e-12)
+    # unshaped 0/1 with a time-out: the tail is 0, so only the reward at the end counts
+    np.testing.assert_allclose(behaviour_returns(_one_episode(T, False, 1.0), g), g ** n, rtol=1e-12)
+    with pytest.raises(ConfigError, match="gamma"):
+        behaviour_returns(_one_episode(5, False, 0.0), 1.0)
+
+
+def test_behaviour_returns_equal_a_plain_loop_and_compose_over_windows():
+    ds, eps = make_dataset(False)
+    scale, shift = 10.0, -5.0
+    tail = shift / (1 - GAMMA)
+    ref = []
+    for ep in eps:
+        T, r = len(ep["rewards"]), scale * ep["rewards"].astype(np.float64) + shift
+        for t in range(T):
+            G = sum(GAMMA ** (k - t) * r[k] for k in range(t, T))
+            ref.append(G + (0.0 if ep["terminals"][-1] else GAMMA ** (T - t) * tail))
+    got = behaviour_returns(ds, GAMMA, scale, shift)
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
+    # a window's shaped reward plus gamma^L times the return where it ends is the return where it starts
+    starts = high_level_starts(ds, C)
+    np.testing.assert_array_equal(behaviour_returns(ds, GAMMA, scale, shift, rows=starts), got[starts])
+    hi = relabel_high_level(toy_encoder, ds, C, GAMMA)
+    for i, t in enumerate(starts.tolist()):
+        end = int(ds.row_episode_end[t])
+        L = min(C, end - t)
+        after = 0.0 if hi.dones[i] else (got[t + L] if t + L < end else tail)
+        assert got[t] == pytest.approx(scale * hi.rewards[i] + shift * hi.discount_sum[i] + GAMMA ** L * after, rel=1e-5)
