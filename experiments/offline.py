@@ -597,12 +597,15 @@ def return_bounds(reward_scale: float, reward_shift: float, discount: float) -> 
     return min(0.0, lo) / (1.0 - discount), max(0.0, hi) / (1.0 - discount)
 
 
-def critic_check(history: list[dict], n: int, bounds: tuple[float, float], tolerance: float = 0.5) -> dict | None:
+def critic_check(history: list[dict], n: int, bounds: tuple[float, float], tolerance: float = 0.5,
+                 behaviour_return: float | None = None) -> dict | None:
     """Each run's last logged Q on the data's actions (`q_data`, or IQL's `q`) against the returns
     the shaped reward allows (`return_bounds`). A value outside them by more than `tolerance` times
     their width marks a critic that diverged or whose conservatism swamps the reward, so that its
-    success rate does not measure the method. None when the learner logs no Q (BC) or no update
-    ran in this call."""
+    success rate does not measure the method. `behaviour_return` (the mean of `behaviour_returns`
+    over the rows the critic trains on) is recorded beside the Q values: a Q well above it claims
+    the learned policy beats the data's own continuation by that much. None when the learner logs
+    no Q (BC) or no update ran in this call."""
     key = next((k for k in ("q_data", "q") if any(k in r for r in history)), None)
     if key is None:
         return None
@@ -613,8 +616,11 @@ def critic_check(history: list[dict], n: int, bounds: tuple[float, float], toler
     lo, hi = bounds
     slack = tolerance * (hi - lo)
     q = [last[i][1] for i in range(n)]
-    return {"metric": key, "step": max(s for s, _ in last.values()), "q": q, "return_bounds": [lo, hi],
-            "tolerance": tolerance, "outside": [bool(v < lo - slack or v > hi + slack) for v in q]}
+    out = {"metric": key, "step": max(s for s, _ in last.values()), "q": q, "return_bounds": [lo, hi],
+           "tolerance": tolerance, "outside": [bool(v < lo - slack or v > hi + slack) for v in q]}
+    if behaviour_return is not None:
+        out["behaviour_return"] = float(behaviour_return)
+    return out
 
 
 def plot_curves(path: str, steps, success, title: str) -> str:
@@ -752,7 +758,16 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     critic = None
     # BC has no critic; a soft backup adds entropy to Q, which the reward does not bound
     if cfg.reward_scale is not None and cfg.reward_shift is not None and not getattr(lcfg, "backup_entropy", False):
-        critic = critic_check(res.history, n, return_bounds(cfg.reward_scale, cfg.reward_shift, cfg.discount))
+        from opal_jax.data.relabel import behaviour_returns, high_level_starts
+
+        mc = behaviour_returns(ds, cfg.discount, cfg.reward_scale, cfg.reward_shift,
+                               rows=high_level_starts(ds, cfg.c if latent else 1))
+        critic = critic_check(res.history, n, return_bounds(cfg.reward_scale, cfg.reward_shift, cfg.discount),
+                              behaviour_return=float(np.mean(mc)))
+        if critic is not None:
+            print(f"[offline] Q on the data's actions per seed: {', '.join(f'{v:.4g}' for v in critic['q'])}; "
+                  f"the data's own discounted return under this reward: {critic['behaviour_return']:.4g} "
+                  f"('critic_check' in the results file)", flush=True)
     if critic is not None and any(critic["outside"]):
         bad = ", ".join(f"seed {seeds[i]}: {v:.4g}" for i, v in enumerate(critic["q"]) if critic["outside"][i])
         lo, hi = critic["return_bounds"]

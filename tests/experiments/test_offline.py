@@ -123,6 +123,14 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert out["command"].startswith("python -m opal_jax offline")
     lo, hi = out["critic_check"]["return_bounds"]  # the preset's r - 1 with gamma 0.99
     assert (lo, hi) == pytest.approx((-100.0, 0.0)) and len(out["critic_check"]["q"]) == 2
+    # beside Q: the data's own return under r - 1, over the window starts the critic trains on (c = 4)
+    from opal_jax.data.loaders import load_dataset
+    from opal_jax.data.relabel import behaviour_returns, high_level_starts
+
+    ds = load_dataset(data)
+    mc = behaviour_returns(ds, 0.99, 1.0, -1.0, rows=high_level_starts(ds, 4))
+    assert out["critic_check"]["behaviour_return"] == pytest.approx(float(np.mean(mc)))
+    assert -100.0 < out["critic_check"]["behaviour_return"] < 0.0
 
     bc = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
     assert bc["method"] == "bc" and len(bc["final_success"]) == 2
@@ -425,6 +433,8 @@ def test_critic_check_flags_only_the_runs_whose_last_q_is_far_outside_the_bounds
             {"step": 2000, "run": 0, "q_data": -102.0}, {"step": 2000, "run": 1, "q_data": -3000.0},
             {"step": 2000, "run": 0, "eval/success": 0.5}]
     out = offline.critic_check(hist, 2, (-100.0, 0.0))
+    assert "behaviour_return" not in out
+    assert offline.critic_check(hist, 2, (-100.0, 0.0), behaviour_return=-99.5)["behaviour_return"] == -99.5
     assert out["metric"] == "q_data" and out["step"] == 2000
     assert out["q"] == [-102.0, -3000.0]  # each run's last logged value, not its worst
     assert out["outside"] == [False, True]  # -102 is inside the 50-unit slack, -3000 is not
