@@ -212,6 +212,8 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
     for k in ("time_limit", "eval_reserve"):
         if getattr(out, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
+    if out.discount is None or not 0.0 < out.discount < 1.0:  # 1 has no bounded return (critic check, tail)
+        raise ConfigError(f"--discount must be in (0, 1), got {out.discount}")
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
         if getattr(out, k) is None or getattr(out, k) < 1:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")

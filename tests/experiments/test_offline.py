@@ -30,7 +30,7 @@ def test_presets_fill_unset_flags_and_user_flags_win():
 
 @pytest.mark.parametrize("argv", [["--method", "sac"], ["--seeds", "1,1"], ["--z-mode", "median"],
                                   ["--num-updates", "0"], ["--time-limit", "-5"], ["--eval-reserve", "-1"],
-                                  ["--eval-policy", "mean"]])
+                                  ["--eval-policy", "mean"], ["--discount", "1.0"], ["--discount", "0"]])
 def test_bad_flags_raise_config_error(argv):
     with pytest.raises(ConfigError):
         offline.resolve(offline.parse_args(argv))
