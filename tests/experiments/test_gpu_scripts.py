@@ -10,9 +10,11 @@ primitives in place."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
+import sys
 
 import pytest
 
@@ -20,19 +22,31 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
+# the scripts' settings, dropped from the caller's environment so each test sets its own
+_SCRIPT_VARS = ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRETRAIN_SEEDS", "PRIMITIVES", "EVAL_AGAIN",
+                "EVAL_EVERY", "OUT", "JAX_COMPILATION_CACHE_DIR")
+
+
+def _install_scripts(tmp_path, stubs: dict[str, str]) -> None:
+    """A copy of experiments/gpu in tmp_path and executables `stubs` (name -> text) in tmp_path/stub."""
+    shutil.copytree(os.path.join(ROOT, "experiments", "gpu"), tmp_path / "experiments" / "gpu")
+    (tmp_path / "stub").mkdir()
+    for name, text in stubs.items():
+        (tmp_path / "stub" / name).write_text(text)
+        (tmp_path / "stub" / name).chmod(0o755)
+
+
+def _script_env(tmp_path, **env: str) -> dict[str, str]:
+    full = {k: v for k, v in os.environ.items() if k not in _SCRIPT_VARS}
+    full.update(env, PATH=f"{tmp_path / 'stub'}:{os.environ.get('PATH', '/usr/bin:/bin')}", OUT=str(tmp_path / "out"))
+    return full
+
 
 def run_plan(tmp_path, plan: str, script: str = "offline_antmaze.sh", args: tuple[str, ...] = ("antmaze-medium-diverse",),
              **env: str) -> subprocess.CompletedProcess:
-    shutil.copytree(os.path.join(ROOT, "experiments", "gpu"), tmp_path / "experiments" / "gpu")
-    stub = tmp_path / "stub"
-    stub.mkdir()
-    (stub / "python3").write_text("#!/bin/sh\necho stub python3 \"$@\"\nexit 1\n")
-    (stub / "python3").chmod(0o755)
-    full = {k: v for k, v in os.environ.items()
-            if k not in ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRIMITIVES", "OUT")}
-    full.update(env, PATH=f"{stub}:{os.environ.get('PATH', '/usr/bin:/bin')}", OUT=str(tmp_path / "out"))
+    _install_scripts(tmp_path, {"python3": "#!/bin/sh\necho stub python3 \"$@\"\nexit 1\n"})
     return subprocess.run(["bash", f"experiments/gpu/{script}", *args, plan],
-                          cwd=tmp_path, env=full, capture_output=True, text=True, timeout=60)
+                          cwd=tmp_path, env=_script_env(tmp_path, **env), capture_output=True, text=True, timeout=60)
 
 
 @pytest.mark.parametrize("plan, env, message", [
@@ -143,26 +157,14 @@ else:
 def run_recorded(tmp_path, plan: str, **env: str) -> tuple[subprocess.CompletedProcess, list[list[str]]]:
     """Run offline_antmaze.sh in tmp_path (reused across calls, like a warm machine) with the
     recorder for `python3` and a stub `nvidia-smi`; returns the process and the recorded argvs."""
-    import sys
-
     if not (tmp_path / "experiments").exists():
-        shutil.copytree(os.path.join(ROOT, "experiments", "gpu"), tmp_path / "experiments" / "gpu")
-        stub = tmp_path / "stub"
-        stub.mkdir()
-        (stub / "python3").write_text(_RECORDER.format(python=sys.executable))
-        (stub / "nvidia-smi").write_text("#!/bin/sh\necho 'Stub GPU, 1 MiB'\n")
-        for f in ("python3", "nvidia-smi"):
-            (stub / f).chmod(0o755)
+        _install_scripts(tmp_path, {"python3": _RECORDER.format(python=sys.executable),
+                                    "nvidia-smi": "#!/bin/sh\necho 'Stub GPU, 1 MiB'\n"})
     log = tmp_path / "calls.jsonl"
     log.unlink(missing_ok=True)
-    full = {k: v for k, v in os.environ.items()
-            if k not in ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRETRAIN_SEEDS", "PRIMITIVES", "EVAL_AGAIN",
-                         "EVAL_EVERY", "OUT", "JAX_COMPILATION_CACHE_DIR")}
-    full.update(env, PATH=f"{tmp_path / 'stub'}:{os.environ.get('PATH', '/usr/bin:/bin')}",
-                OUT=str(tmp_path / "out"), STUB_LOG=str(log))
-    proc = subprocess.run(["bash", "experiments/gpu/offline_antmaze.sh", "antmaze-medium-diverse", plan],
-                          cwd=tmp_path, env=full, capture_output=True, text=True, timeout=120)
-    calls = [__import__("json").loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    proc = subprocess.run(["bash", "experiments/gpu/offline_antmaze.sh", "antmaze-medium-diverse", plan], cwd=tmp_path,
+                          env=_script_env(tmp_path, **env, STUB_LOG=str(log)), capture_output=True, text=True, timeout=120)
+    calls = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     return proc, calls
 
 
