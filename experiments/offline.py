@@ -137,6 +137,12 @@ class OfflineConfig:
     """IQL expectile tau of the value loss."""
     beta: float | None = None
     """IQL inverse temperature of advantage-weighted regression."""
+    sweep: str | None = None
+    """NAME=V1,V2,...: train each value of one learner hyperparameter (a field of the method's
+    CQLHparams, IQLHparams or BCHparams, e.g. cql_weight=1,2,5) with every seed, all values x seeds
+    runs in one vmapped jit. Run (value, seed) shares the seed's key, batches and primitives with
+    the other values' runs, so the values differ in that number only. One results file per value,
+    <tag>_<NAME><value>.json; the value replaces the flag of the same name."""
     eval_every: int | None = None
     """evaluate every this many updates (and at the end)."""
     eval_episodes: int | None = None
@@ -212,6 +218,7 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
     for k in ("time_limit", "eval_reserve"):
         if getattr(out, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
+    parse_sweep(out)  # a bad --sweep fails here, before any work
     if out.discount is None or not 0.0 < out.discount < 1.0:  # 1 has no bounded return (critic check, tail)
         raise ConfigError(f"--discount must be in (0, 1), got {out.discount}")
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
@@ -224,13 +231,66 @@ def is_hierarchical(method: str) -> bool:
     return method.startswith("cql_opal")
 
 
-def result_tag(cfg: OfflineConfig) -> str:
+def _base_tag(cfg: OfflineConfig) -> str:
     if cfg.tag:
         return cfg.tag
     tag = cfg.method
     if is_hierarchical(cfg.method) and cfg.latent_dim != 8:
         tag += f"_z{cfg.latent_dim}"
     return tag
+
+
+def result_tag(cfg: OfflineConfig) -> str:
+    """The run's name: its run dir <run_dir>/<tag>, and its results file unless it sweeps
+    (`result_tags`). --tag, else the method (+ _z<dim> when dim z != 8; + _sweep_<NAME> with
+    --sweep and no --tag, so a sweep never resumes the plain run's dir)."""
+    sweep = parse_sweep(cfg)
+    return _base_tag(cfg) + (f"_sweep_{sweep[0]}" if sweep and not cfg.tag else "")
+
+
+def result_tags(cfg: OfflineConfig) -> list[str]:
+    """The results files' names: [result_tag], or with --sweep one per value, <tag>_<NAME><value>."""
+    sweep = parse_sweep(cfg)
+    if sweep is None:
+        return [result_tag(cfg)]
+    name, values = sweep
+    return [f"{_base_tag(cfg)}_{name}{v:g}" for v in values]
+
+
+# CQLHparams / IQLHparams fields that --sweep leaves alone: the critic check, the return bounds,
+# the bound of z and the results' reward line read them from the flags
+_UNSWEPT = ("discount", "reward_scale", "reward_shift", "action_scale")
+
+
+def sweepable(method: str) -> tuple[str, ...]:
+    """The learner hyperparameters of `method` that --sweep may vary (its Hparams' fields but
+    `_UNSWEPT`): each is a pytree leaf of the learner state, so the runs of one vmapped jit can
+    hold different values."""
+    from opal_jax.agents import bc, cql, iql
+
+    cls = {"iql": iql.IQLHparams, "bc": bc.BCHparams}.get(method, cql.CQLHparams)
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name not in _UNSWEPT)
+
+
+def parse_sweep(cfg: OfflineConfig) -> tuple[str, tuple[float, ...]] | None:
+    """--sweep NAME=V1,V2,... -> (NAME, values), or None without --sweep; ConfigError on a name
+    the method has no such hyperparameter for, fewer than two values, a repeat or a non-number."""
+    if not cfg.sweep:
+        return None
+    name, sep, vals = cfg.sweep.partition("=")
+    name = name.strip().replace("-", "_")
+    names = sweepable(cfg.method)
+    if not sep or name not in names:
+        raise ConfigError(f"--sweep {cfg.sweep!r}: give NAME=V1,V2,... with NAME one of {cfg.method}'s "
+                          f"hyperparameters {', '.join(names)}")
+    try:
+        values = tuple(float(v) for v in vals.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"--sweep {cfg.sweep!r}: the values must be numbers, comma-separated") from None
+    if len(values) < 2 or len(set(values)) != len(values) or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"--sweep {cfg.sweep!r}: give at least two distinct finite values (one value: "
+                          f"its own flag)")
+    return name, values
 
 
 EVAL_POLICIES = ("mode", "sample")
@@ -472,19 +532,22 @@ def _learner_fns(kind: str, lcfg, hp, z_scales: tuple[float, ...]):
     (keyed on the step and init functions built from these) reuse their compilations."""
     from opal_jax.agents import bc, cql, iql
 
+    # init(key, i, swept=None): data row i (CQL+OPAL's bound of z), `swept` = {name: value} of --sweep
     if kind == "cql":
         actor, _ = cql.networks(lcfg)
         scales = jnp.asarray(z_scales, jnp.float32)
-        return (lambda key, i: cql.init(key, lcfg, hp.replace(action_scale=scales[i])),
+        return (lambda key, i, swept=None: cql.init(key, lcfg, hp.replace(action_scale=scales[i], **(swept or {}))),
                 lambda s, b, k: cql.update(s, b, k, lcfg),
                 lambda s: (s.actor_params, s.hparams.action_scale),
                 lambda p, o, k=None: _mode_or_sample(cql.policy(actor, p[0], o, p[1]), k))
     if kind == "iql":
         actor, _, _ = iql.networks(lcfg)
-        return (lambda key, i: iql.init(key, lcfg, hp), lambda s, b, k: iql.update(s, b, lcfg),
+        return (lambda key, i, swept=None: iql.init(key, lcfg, hp.replace(**(swept or {}))),
+                lambda s, b, k: iql.update(s, b, lcfg),
                 lambda s: s.actor_params, lambda p, o, k=None: jnp.clip(_mode_or_sample(actor.apply(p, o), k), -1.0, 1.0))
     net = bc.policy_net(lcfg)
-    return (lambda key, i: bc.init(key, lcfg, hp), lambda s, b, k: bc.update(s, b, lcfg),
+    return (lambda key, i, swept=None: bc.init(key, lcfg, hp.replace(**(swept or {}))),
+            lambda s, b, k: bc.update(s, b, lcfg),
             lambda s: s.params, lambda p, o, k=None: _mode_or_sample(net.apply(p, o), k))
 
 
@@ -496,8 +559,9 @@ def _mode_or_sample(dist, key):
 
 @functools.lru_cache(maxsize=16)
 def run_state_init(init_one):
-    """init_fn(key, data_index) -> RunState around a learner initialiser (memoised like it)."""
-    return lambda key, data_index: RunState(data_index=data_index, learner=init_one(key, data_index))
+    """init_fn(key, (data_index, swept)) -> RunState around a learner initialiser (memoised like
+    it); `swept` is the run's {name: value} of --sweep ({} without one)."""
+    return lambda key, row: RunState(data_index=row[0], learner=init_one(key, row[0], row[1]))
 
 
 def _mesh(cfg: OfflineConfig, runs: int):
@@ -654,7 +718,8 @@ def plot_curves(path: str, steps, success, title: str) -> str:
 # --------------------------------------------------------------------------- main
 
 def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = None) -> dict:
-    """The whole pipeline for one (env, method); returns the results payload (also written).
+    """The whole pipeline for one (env, method); returns the results payload (also written), or
+    with --sweep {"sweep": NAME, "values": [...], "results": [one payload per value]}.
     `data` = (Dataset, metadata) reuses an already loaded/generated dataset."""
     from opal_jax.data.relabel import flat_transitions, to_device
     from opal_jax.envs.registry import parse_name
@@ -662,20 +727,23 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
 
     cfg = resolve(cfg)
     spec = parse_name(cfg.env)
-    tag = result_tag(cfg)
+    sweep = parse_sweep(cfg)
     run_dir = _run_dir(cfg)
     check_settings(run_dir, {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING},
                    name="offline_settings.json", hint=f"use another --tag or --run-dir, or delete {run_dir} "
                    "to start it again")
     finished = finished_run(cfg)
     if finished:
-        path, payload = finished
-        print(f"[offline] {spec.dataset_name} {tag}: {path} holds this run, finished at {payload['updates_done']} "
-              f"updates; nothing to do (a larger --num-updates trains on, another --eval-episodes or --eval-seed "
-              f"evaluates again)")
-        return payload
+        for path, payload in finished:
+            print(f"[offline] {spec.dataset_name} {payload['tag']}: {path} holds this run, finished at "
+                  f"{payload['updates_done']} updates; nothing to do (a larger --num-updates trains on, another "
+                  f"--eval-episodes or --eval-seed evaluates again)")
+        return _returned(sweep, [p for _, p in finished])
     seeds = list(cfg.seeds)
-    n = len(seeds)
+    # --sweep: runs = values x seeds, value-major (run g * len(seeds) + j is value g with seed j)
+    V = len(sweep[1]) if sweep else 1
+    n = V * len(seeds)
+    swept = {sweep[0]: jnp.repeat(jnp.asarray(sweep[1], jnp.float32), len(seeds))} if sweep else {}
     t_start = time.time()
     timings = {}
 
@@ -697,7 +765,9 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         print(f"[offline] D_hi: {hi.observations.shape[0]} windows of c={cfg.c}, z_scale={z_scales}, "
               f"{int(np.sum(np.asarray(hi.dones)))} end at a terminal ({timings['relabel_s']:.0f} s)")
         t0 = time.time()
-        decoders = finetune_decoders(prims, lo, cfg, run_dir, seeds)
+        # one fine-tuned primitive policy per seed; a sweep's values share their seed's
+        decoders = jax.tree.map(lambda x: jnp.tile(x, (V,) + (1,) * (x.ndim - 1)),
+                                finetune_decoders(prims, lo, cfg, run_dir, seeds))
         timings["finetune_s"] = time.time() - t0
         del lo
         init_one, update_fn, actor_of, act, lcfg, hp = build_learner(
@@ -743,19 +813,17 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      time_limit_s=max(cfg.time_limit - (time.time() - t_start), 1.0) if cfg.time_limit else 0.0,
                      eval_reserve_s=float(cfg.eval_reserve))
     t0 = time.time()
-    res = train(init_fn, step_fn, data, tc, seeds, hparams=data_rows(n, S),
+    res = train(init_fn, step_fn, data, tc, seeds * V, hparams=(data_rows(n, S), swept),
                 run_dir=os.path.join(run_dir, RL_STAGE_DIR), eval_fn=eval_fn, mesh=_mesh(cfg, n))
     timings["offline_rl_s"] = time.time() - t0
     timings["eval_s_each"] = eval_seconds
     timings["updates_per_s_per_seed"] = res.steps_per_second
+    if sweep:
+        timings["runs_in_one_jit"] = n
 
     curves = success_curves(os.path.join(run_dir, "offline", f"{cfg.method}_eval.csv"), eval_log, n,
                             key=f"eval/success{sfx}")
-    steps_eval = curves["step"]
     final = eval_log[max(eval_log)]
-    final_success = [float(np.mean(final["success"][i])) for i in range(n)]
-    # the ant: the fraction of each seed's final episodes that ended with the ant on its back
-    flipped = {"final_flipped": [float(np.mean(final["flipped"][i])) for i in range(n)]} if "flipped" in final else {}
     wall = time.time() - t_start
     critic = None
     # BC has no critic; a soft backup adds entropy to Q, which the reward does not bound
@@ -767,9 +835,37 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         critic = critic_check(res.history, n, return_bounds(cfg.reward_scale, cfg.reward_shift, cfg.discount),
                               behaviour_return=float(np.mean(mc)))
         if critic is not None:
-            print(f"[offline] Q on the data's actions per seed: {', '.join(f'{v:.4g}' for v in critic['q'])}; "
-                  f"the data's own discounted return under this reward: {critic['behaviour_return']:.4g} "
-                  f"('critic_check' in the results file)", flush=True)
+            print(f"[offline] Q on the data's actions per {'run' if sweep else 'seed'}: "
+                  f"{', '.join(f'{v:.4g}' for v in critic['q'])}; the data's own discounted return under this "
+                  f"reward: {critic['behaviour_return']:.4g} ('critic_check' in the results file)", flush=True)
+
+    common = {"res": res, "curves": curves, "final": final, "critic": critic, "wall": wall, "timings": timings,
+              "lcfg": lcfg, "hp": hp, "extra": extra, "data_meta": data_meta, "spec": spec, "run_dir": run_dir,
+              "argv": argv, "maze": spec.maze}
+    tags = result_tags(cfg)
+    if sweep is None:
+        return _write_results(cfg, tags[0], list(range(n)), None, common)
+    return _returned(sweep, [_write_results(cfg, t, list(range(g * len(seeds), (g + 1) * len(seeds))),
+                                            (sweep[0], sweep[1][g], tags), common) for g, t in enumerate(tags)])
+
+
+def _returned(sweep, payloads: list[dict]) -> dict:
+    """`run`'s return: the one payload, or a sweep's {"sweep", "values", "results"}."""
+    if sweep is None:
+        return payloads[0]
+    return {"sweep": sweep[0], "values": list(sweep[1]), "results": payloads}
+
+
+def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple | None, c: dict) -> dict:
+    """Write results/<env>/<tag>.json and its two plots for the runs `runs` of the jit (all of
+    them, or one --sweep value's seeds: `swept` = (name, value, every value's tag)); -> payload."""
+    seeds, final, spec = list(cfg.seeds), c["final"], c["spec"]
+    final_success = [float(np.mean(final["success"][i])) for i in runs]
+    # the ant: the fraction of each seed's final episodes that ended with the ant on its back
+    flipped = {"final_flipped": [float(np.mean(final["flipped"][i])) for i in runs]} if "flipped" in final else {}
+    critic = c["critic"]
+    if critic is not None:
+        critic = {**critic, "q": [critic["q"][i] for i in runs], "outside": [critic["outside"][i] for i in runs]}
     if critic is not None and any(critic["outside"]):
         bad = ", ".join(f"seed {seeds[i]}: {v:.4g}" for i, v in enumerate(critic["q"]) if critic["outside"][i])
         lo, hi = critic["return_bounds"]
@@ -780,12 +876,24 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
 
     results_dir = os.path.join(cfg.results_dir, spec.dataset_name)
     os.makedirs(results_dir, exist_ok=True)
+    steps_eval = c["curves"]["step"]
+    success = [c["curves"]["success"][i] for i in runs]
     title = f"{spec.dataset_name} {tag}: {100 * np.mean(final_success):.1f} +- {100 * np.std(final_success):.1f}%"
-    curve_png = plot_curves(os.path.join(results_dir, f"{tag}_curve.png"), steps_eval, curves["success"], title)
-    heat_png = plot_visitation(os.path.join(results_dir, f"{tag}_heatmap.png"), spec.maze, final["xy"],
-                               final["steps"], title)
+    curve_png = plot_curves(os.path.join(results_dir, f"{tag}_curve.png"), steps_eval, success, title)
+    heat_png = plot_visitation(os.path.join(results_dir, f"{tag}_heatmap.png"), c["maze"],
+                               np.asarray(final["xy"])[runs], np.asarray(final["steps"])[runs], title)
     steps_to_success = [float(np.mean(final["steps"][i][final["success"][i] > 0])) if np.any(final["success"][i] > 0)
-                        else None for i in range(n)]
+                        else None for i in runs]
+    extra = dict(c["extra"])
+    hparams = {k: float(v) for k, v in dataclasses.asdict(c["hp"]).items()}
+    if "z_scale" in extra:
+        extra["z_scale"] = [extra["z_scale"][i] for i in runs]
+        hparams["action_scale"] = extra["z_scale"]  # per seed
+    if swept is not None:
+        name, value, tags = swept
+        hparams[name] = float(value)  # the flag of that name does not apply
+        extra["sweep"] = {"name": name, "value": float(value), "files": tags, "run_dir_tag": result_tag(cfg)}
+    res = c["res"]
     payload = {
         "env": spec.dataset_name, "method": cfg.method, "tag": tag, "seeds": seeds,
         "final_success": final_success, **flipped,
@@ -793,31 +901,30 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         "final_success_mean": float(np.mean(final_success)), "final_success_std": float(np.std(final_success)),
         "mean_steps_to_success": steps_to_success,
         "critic_check": critic,
-        "curves": curves,
+        "curves": {"step": steps_eval, "success": success},
         "config": dataclasses.asdict(cfg),
-        "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(lcfg).items()},
-        "learner_hparams": {**{k: float(v) for k, v in dataclasses.asdict(hp).items()},
-                            **({"action_scale": extra["z_scale"]} if latent else {})},  # per seed
+        "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(c["lcfg"]).items()},
+        "learner_hparams": hparams,
         "reward_shaping": f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" if cfg.method != "bc" else None,
-        "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (argv or [])),
-        "wall_clock_s": wall, "timings": timings, "device": device_name(),
-        "data": data_meta, "integrator": integrator_label(cfg.env, cfg.integrator),
+        "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (c["argv"] or [])),
+        "wall_clock_s": c["wall"], "timings": c["timings"], "device": device_name(),
+        "data": c["data_meta"], "integrator": integrator_label(cfg.env, cfg.integrator),
         "eval_episodes": int(cfg.eval_episodes), "eval_policy": cfg.eval_policy, "plots": [curve_png, heat_png],
-        "run_dir": run_dir, "date": utc_now(),
+        "run_dir": c["run_dir"], "date": utc_now(),
         **extra,
     }
     path = os.path.join(results_dir, f"{tag}.json")
     # a resumed run keeps the record of the calls before it (same run dir): total wall-clock
-    prev_calls = previous_calls(path, run_dir, res.resumed_from)
+    prev_calls = previous_calls(path, c["run_dir"], res.resumed_from)
     payload["calls"] = prev_calls + [{"call": len(prev_calls) + 1, "resumed_from": int(res.resumed_from),
-                                      "updates_reached": int(res.steps_done), "wall_clock_s": wall,
+                                      "updates_reached": int(res.steps_done), "wall_clock_s": c["wall"],
                                       "time_limit_s": float(cfg.time_limit), "device": device_name(),
                                       "date": payload["date"]}]
-    payload["wall_clock_s_total"] = float(sum(c["wall_clock_s"] for c in payload["calls"]))
+    payload["wall_clock_s_total"] = float(sum(call["wall_clock_s"] for call in payload["calls"]))
     with open(path, "w") as f:
         json.dump(payload, f, indent=1, default=_json_default)
     print(f"[offline] {spec.dataset_name} {tag}: success {100 * np.mean(final_success):.1f} +- "
-          f"{100 * np.std(final_success):.1f}% over seeds {seeds} ({wall:.0f} s on {device_name()}) -> {path}")
+          f"{100 * np.std(final_success):.1f}% over seeds {seeds} ({c['wall']:.0f} s on {device_name()}) -> {path}")
     return payload
 
 
@@ -838,10 +945,10 @@ def stored_result(path: str, config: dict, ignore: Sequence[str] = (), done: Cal
     return payload if done is None or done(payload) else None
 
 
-def finished_run(cfg: OfflineConfig) -> tuple[str, dict] | None:
-    """(path, payload) of `cfg`'s results file if it records this very run (same run dir, every
-    setting but those in `_NOT_RESULTS`) trained to --num-updates, and the run dir still holds
-    its checkpoint; else None. Such a call has nothing to train or evaluate: `run` returns the
+def finished_run(cfg: OfflineConfig) -> list[tuple[str, dict]] | None:
+    """[(path, payload)] of `cfg`'s results file (one per value with --sweep) if each records this
+    very run (same run dir, every setting but those in `_NOT_RESULTS`) trained to --num-updates,
+    and the run dir still holds its checkpoint; else None. Such a call has nothing to train or evaluate: `run` returns the
     stored payload. A larger --num-updates trains on; another --eval-episodes or --eval-seed
     evaluates the final policy again. A results file with no run behind it (a fresh clone's
     tracked results, a deleted run dir) is not a finished run: the call trains from scratch."""
@@ -850,13 +957,18 @@ def finished_run(cfg: OfflineConfig) -> tuple[str, dict] | None:
 
     cfg = resolve(cfg)
     spec = parse_name(cfg.env)
-    path = os.path.join(cfg.results_dir, spec.dataset_name, f"{result_tag(cfg)}.json")
     run_dir = _run_dir(cfg)
     if not saved_steps(os.path.join(run_dir, RL_STAGE_DIR)):
         return None
-    payload = stored_result(path, dataclasses.asdict(cfg), _NOT_RESULTS,
-                            done=lambda r: r.get("run_dir") == run_dir and int(r.get("updates_done", -1)) >= cfg.num_updates)
-    return (path, payload) if payload is not None else None
+    out = []
+    for tag in result_tags(cfg):
+        path = os.path.join(cfg.results_dir, spec.dataset_name, f"{tag}.json")
+        payload = stored_result(path, dataclasses.asdict(cfg), _NOT_RESULTS,
+                                done=lambda r: r.get("run_dir") == run_dir and int(r.get("updates_done", -1)) >= cfg.num_updates)
+        if payload is None:
+            return None
+        out.append((path, payload))
+    return out
 
 
 def previous_calls(path: str, run_dir: str, resumed_from: int) -> list[dict]:

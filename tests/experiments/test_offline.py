@@ -36,6 +36,26 @@ def test_bad_flags_raise_config_error(argv):
         offline.resolve(offline.parse_args(argv))
 
 
+@pytest.mark.parametrize("sweep", ["cql_weight", "cql_weight=5", "cql_weight=1,1", "cql_weight=1,x",
+                                   "discount=0.9,0.99", "beta=1,3", "cql_weight=1,nan"])
+def test_bad_sweeps_raise_config_error(sweep):
+    with pytest.raises(ConfigError, match="--sweep"):
+        offline.resolve(offline.parse_args(["--method", "cql", "--sweep", sweep]))
+
+
+def test_a_sweep_names_one_run_dir_and_one_results_file_per_value():
+    cfg = offline.resolve(offline.parse_args(["--method", "cql_opal", "--sweep", "cql-weight=1,2.5,5"]))
+    assert offline.parse_sweep(cfg) == ("cql_weight", (1.0, 2.5, 5.0))
+    assert offline.result_tag(cfg) == "cql_opal_sweep_cql_weight"  # not the plain run's dir
+    assert offline.result_tags(cfg) == ["cql_opal_cql_weight1", "cql_opal_cql_weight2.5", "cql_opal_cql_weight5"]
+    tagged = dataclasses.replace(cfg, tag="w")
+    assert offline.result_tag(tagged) == "w" and offline.result_tags(tagged)[0] == "w_cql_weight1"
+    iql = offline.resolve(offline.parse_args(["--method", "iql", "--sweep", "expectile=0.7,0.9"]))
+    assert offline.parse_sweep(iql) == ("expectile", (0.7, 0.9))
+    assert "cql_weight" in offline.sweepable("cql_opal") and "reward_shift" not in offline.sweepable("cql")
+    assert offline.result_tags(offline.resolve(offline.parse_args(["--method", "bc"]))) == ["bc"]
+
+
 def test_integrator_comes_from_the_dataset_and_a_mismatch_is_refused(tmp_path):
     from opal_jax.data.dataset import Dataset
     from opal_jax.data.writers import write_d4rl
@@ -138,6 +158,49 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert bc["integrator"] is None and bc["config"]["integrator"] is None  # the ball has no integrator choice
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_a_sweep_trains_each_value_with_every_seed_in_one_jit_and_each_equals_its_solo_run(tmp_path, capsys):
+    """--sweep cql_weight=0.5,5 with seeds 0, 1 (fixed weight): four runs in one jit, one results file per value.
+    The weight-5 file equals the plain run with --cql-weight 5 (same seeds, keys and batches);
+    the two values' critics differ; the same command again is a finished run."""
+    from opal_jax.cli import main as cli
+
+    data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
+    res = str(tmp_path / "results")
+    common = ["offline", "--env", "pointmaze-umaze-diverse", "--dataset", data, "--results-dir", res,
+              "--method", "cql", "--seeds", "0,1", "--lagrange", "false", "--run-dir", str(tmp_path / "runs"), *TINY]
+    sweep = [*common, "--tag", "w", "--sweep", "cql_weight=0.5,5"]
+    assert cli(sweep) == 0
+    env_dir = os.path.join(res, "pointmaze-umaze-diverse")
+    lo, hi = (json.load(open(os.path.join(env_dir, f"w_cql_weight{v}.json"))) for v in ("0.5", "5"))
+    assert cli([*common, "--tag", "solo5", "--cql-weight", "5"]) == 0
+    solo = json.load(open(os.path.join(env_dir, "solo5.json")))
+    for r, w in ((lo, 0.5), (hi, 5.0)):
+        assert r["seeds"] == [0, 1] and len(r["final_success"]) == 2 and r["learner_hparams"]["cql_weight"] == w
+        assert r["sweep"] == {"name": "cql_weight", "value": w, "files": ["w_cql_weight0.5", "w_cql_weight5"],
+                              "run_dir_tag": "w"}
+        assert np.shape(r["curves"]["success"]) == (2, 2) and len(r["critic_check"]["q"]) == 2
+        assert r["timings"]["runs_in_one_jit"] == 4 and all(os.path.exists(p) for p in r["plots"])
+    assert solo["learner_hparams"]["cql_weight"] == 5.0 and "sweep" not in solo
+    np.testing.assert_allclose(hi["critic_check"]["q"], solo["critic_check"]["q"], rtol=1e-4)
+    assert hi["curves"] == solo["curves"] and hi["final_success"] == solo["final_success"]
+    # each run trained with its own weight: with a fixed weight the critic loss is the TD loss plus
+    # w * (the gap summed over the twin Qs), so (critic_loss - td_loss) / (2 * cql_gap) = w (the
+    # chunk averages keep that ratio: every term is linear)
+    from opal_jax.train.logging import read_csv
+
+    rows = [r for r in read_csv(str(tmp_path / "runs" / "w" / "offline" / "cql.csv")) if int(r["step"]) == 20]
+    w = {int(r["run"]): (float(r["critic_loss"]) - float(r["td_loss"])) / (2 * float(r["cql_gap"])) for r in rows}
+    assert [w[i] for i in range(4)] == pytest.approx([0.5, 0.5, 5.0, 5.0], rel=1e-3)
+    capsys.readouterr()
+    assert cli(sweep) == 0
+    out = capsys.readouterr().out
+    assert "w_cql_weight0.5: " in out and "w_cql_weight5: " in out and out.count("nothing to do") == 2
+    assert offline.run(offline.parse_args(sweep[1:]), sweep[1:])["results"][1] == hi
+    assert "w_cql_weight5" in table.render(res)
 
 
 def test_success_curves_merge_earlier_calls_from_the_eval_csv(tmp_path):
@@ -251,7 +314,7 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsy
     assert cli([*argv, "--time-limit", "600"]) == 0
     assert "finished at 40 updates; nothing to do" in capsys.readouterr().out
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json"))) == done
-    assert offline.finished_run(offline.parse_args(argv[1:]))[1] == done
+    assert offline.finished_run(offline.parse_args(argv[1:]))[0][1] == done
     assert offline.finished_run(offline.parse_args([*argv[1:], "--eval-episodes", "4"])) is None  # evaluates again
     assert offline.finished_run(offline.parse_args([*argv[1:], "--num-updates", "50"])) is None  # trains on
     # the finished run evaluated again with sampled actions, into another results dir: one curve
