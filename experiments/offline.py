@@ -689,20 +689,24 @@ def critic_check(history: list[dict], n: int, bounds: tuple[float, float], toler
     return out
 
 
-def plot_curves(path: str, steps, success, title: str) -> str:
+def plot_curves(path: str, steps, success, title: str, series: dict[str, Any] | None = None) -> str:
+    """Success against updates: each seed thin, the mean thick with +- std shaded. `series`
+    ({label: success rows}) draws one such group per label instead (a --sweep's values)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import EngFormatter
 
-    y = 100 * np.asarray(success, float)  # (S, T)
+    groups = series if series is not None else {None: success}
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    for row in y:
-        ax.plot(steps, row, lw=0.6, alpha=0.4, color="C0")
-    m, s = y.mean(0), y.std(0)
-    ax.plot(steps, m, color="C0", lw=2, label=f"mean of {y.shape[0]} seeds")
-    ax.fill_between(steps, m - s, m + s, color="C0", alpha=0.2, label="+- std")
+    for g, (label, rows) in enumerate(groups.items()):
+        y, color = 100 * np.asarray(rows, float), f"C{g % 10}"  # (S, T)
+        for row in y:
+            ax.plot(steps, row, lw=0.6, alpha=0.4, color=color)
+        m, s = y.mean(0), y.std(0)
+        ax.plot(steps, m, color=color, lw=2, label=label or f"mean of {y.shape[0]} seeds")
+        ax.fill_between(steps, m - s, m + s, color=color, alpha=0.2, label=None if label else "+- std")
     ax.set_xlabel("updates")
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 1M: six-digit ticks run together
     ax.set_ylabel("success rate (%)")
@@ -845,8 +849,16 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     tags = result_tags(cfg)
     if sweep is None:
         return _write_results(cfg, tags[0], list(range(n)), None, common)
-    return _returned(sweep, [_write_results(cfg, t, list(range(g * len(seeds), (g + 1) * len(seeds))),
-                                            (sweep[0], sweep[1][g], tags), common) for g, t in enumerate(tags)])
+    name, values = sweep
+    runs = [list(range(g * len(seeds), (g + 1) * len(seeds))) for g in range(V)]
+    payloads = [_write_results(cfg, t, runs[g], (name, values[g], tags), common) for g, t in enumerate(tags)]
+    # every value's curve in one picture: <run tag>_sweep.png beside the files
+    rows = {f"{name} = {v:g}: {100 * p['final_success_mean']:.1f}%": [curves["success"][i] for i in r]
+            for v, r, p in zip(values, runs, payloads, strict=True)}
+    png = plot_curves(os.path.join(cfg.results_dir, spec.dataset_name, f"{result_tag(cfg)}_sweep.png"), curves["step"],
+                      None, f"{spec.dataset_name} {result_tag(cfg)} ({len(seeds)} seeds a value)", series=rows)
+    print(f"[offline] the sweep's curves: {png}")
+    return _returned(sweep, payloads)
 
 
 def _returned(sweep, payloads: list[dict]) -> dict:

@@ -184,6 +184,7 @@ def test_a_sweep_trains_each_value_with_every_seed_in_one_jit_and_each_equals_it
                               "run_dir_tag": "w"}
         assert np.shape(r["curves"]["success"]) == (2, 2) and len(r["critic_check"]["q"]) == 2
         assert r["timings"]["runs_in_one_jit"] == 4 and all(os.path.exists(p) for p in r["plots"])
+    assert os.path.exists(os.path.join(env_dir, "w_sweep.png"))  # both values' curves in one picture
     assert solo["learner_hparams"]["cql_weight"] == 5.0 and "sweep" not in solo
     np.testing.assert_allclose(hi["critic_check"]["q"], solo["critic_check"]["q"], rtol=1e-4)
     assert hi["curves"] == solo["curves"] and hi["final_success"] == solo["final_success"]
