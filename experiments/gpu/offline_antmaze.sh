@@ -18,6 +18,8 @@
 # interval of that run (25000 updates). A PLAN item TAG=METHOD:SECONDS runs METHOD with
 # `--tag TAG` and the extra flags in $ARGS_TAG (results/<env>/TAG.json, run dir runs/gpu/<env>/TAG),
 # e.g. ARGS_cql_opal_r1="--reward-scale 1 --reward-shift -1" and "cql_opal_r1=cql_opal:300".
+# With --sweep NAME=V1,V2 in $ARGS_TAG the item trains every value with the 4 seeds in one jit
+# and writes TAG_<NAME><value>.json per value (EVAL_AGAIN reads its step from those).
 # PRIMITIVES=DIR instead of PRETRAIN hands saved primitives (one set, a primitives/seed_<i> folder
 # carried in, e.g. under .whl/) to cql_opal as they are: no pretraining, so two calls' arms
 # share one set.
@@ -98,7 +100,17 @@ done
 if [ -n "${EVAL_AGAIN:-}" ]; then  # each item's latest checkpoint evaluated again with these flags
   for mt in $PLAN; do
     plan_item "$mt"
-    n=$(python3 -c "import json; print(json.load(open('runs/gpu/results/$ENV/$tag.json'))['updates_done'])" 2>/dev/null) \
+    # updates_done of $tag.json, or of a --sweep item's first file (<tag>_<NAME><value>.json)
+    n=$(python3 -c "
+import glob, json, os
+d, t = 'runs/gpu/results/$ENV', '$tag'
+for p in [f'{d}/{t}.json'] + sorted(glob.glob(f'{d}/{t}_*.json')):
+    r = json.load(open(p)) if os.path.exists(p) else {}
+    if r.get('tag') == t or r.get('sweep', {}).get('run_dir_tag') == t:
+        print(r['updates_done'])
+        break
+else:
+    raise SystemExit(1)" 2>/dev/null) \
       || { echo "$tag: no results to evaluate again"; continue; }
     echo "[$(since) s] $tag: its step $n evaluated again with $EVAL_AGAIN"
     python3 -m opal_jax offline "${OFFLINE[@]}" --num-updates "$n" --eval-every ${EVAL_EVERY:-50000} $EVAL_AGAIN \

@@ -144,8 +144,14 @@ elif cmd == ["offline"]:
     env, name = flag("--env"), flag("--tag") if "--tag" in argv else flag("--method")
     res = os.path.join(flag("--results-dir"), env)
     os.makedirs(res, exist_ok=True)
-    with open(os.path.join(res, name + ".json"), "w") as f:
-        json.dump({{"updates_done": 1234}}, f)
+    if "--sweep" in argv:  # one file per value, <tag>_<NAME><value>.json, as `offline --sweep` writes
+        key, values = flag("--sweep").split("=")
+        for v in values.split(","):
+            with open(os.path.join(res, f"{{name}}_{{key}}{{v}}.json"), "w") as f:
+                json.dump({{"tag": f"{{name}}_{{key}}{{v}}", "sweep": {{"run_dir_tag": name}}, "updates_done": 4321}}, f)
+    else:
+        with open(os.path.join(res, name + ".json"), "w") as f:
+            json.dump({{"tag": name, "updates_done": 1234}}, f)
     os.makedirs(os.path.join(flag("--run-dir"), name), exist_ok=True)
     open(os.path.join(flag("--run-dir"), name, "train.csv"), "w").close()
     print(f"[offline] {{env}} {{name}}: success 1.0 +- 0.0%")
@@ -221,6 +227,26 @@ def test_plan_loop_builds_each_items_flags_and_eval_again_reevaluates(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert not [c for c in calls if c[2:3] in (["data"], ["pretrain"])]
     assert len(_offline_calls(calls)) == 1
+
+
+def test_eval_again_finds_a_sweep_items_step_in_its_per_value_files(tmp_path):
+    """A --sweep item writes <tag>_<NAME><value>.json, not <tag>.json: EVAL_AGAIN reads its step
+    from them (not from another run's file that merely starts with <tag>_) and evaluates the
+    whole sweep again."""
+    prims = tmp_path / "prims"
+    prims.mkdir()
+    (prims / "config.json").write_text("{}")
+    res = tmp_path / "runs/gpu/results/antmaze-medium-diverse"
+    res.mkdir(parents=True)
+    (res / "w_a.json").write_text(json.dumps({"tag": "w_a", "updates_done": 7}))  # sorts first, not the sweep's
+    proc, calls = run_recorded(tmp_path, "w=cql_opal:100", PRIMITIVES=str(prims),
+                               ARGS_w="--sweep cql_weight=1,5 --lagrange false", EVAL_AGAIN="--eval-policy sample")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    trained, again = _offline_calls(calls)
+    assert _value(trained, "--sweep") == "cql_weight=1,5" and _value(trained, "--primitives") == str(prims)
+    assert _value(again, "--num-updates") == "4321" and _value(again, "--eval-policy") == "sample"
+    assert _without(again, _PER_CALL) == _without(trained, _PER_CALL)
+    assert "w: its step 4321 evaluated again" in proc.stdout
 
 
 def test_rest_with_too_little_budget_left_is_skipped(tmp_path):
