@@ -23,7 +23,9 @@ the same settings is skipped, its results file read back):
    (state visitation of the final policies, paper Fig. 3).
 
 Method names: cql_opal, cql_opal_c1 (the c = 1 ablation), cql, iql, bc. dim z is --latent-dim;
-the results file is tagged accordingly (e.g. cql_opal_z4).
+the results file is tagged accordingly (e.g. cql_opal_z4). `--sweep NAME=V1,V2,...` trains every
+value of one learner hyperparameter with every seed in the same jit, one results file per value
+(<tag>_<NAME><value>.json) and <tag>_sweep.png with all their curves.
 """
 
 from __future__ import annotations
@@ -747,7 +749,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     # --sweep: runs = values x seeds, value-major (run g * len(seeds) + j is value g with seed j)
     V = len(sweep[1]) if sweep else 1
     n = V * len(seeds)
-    swept = {sweep[0]: jnp.repeat(jnp.asarray(sweep[1], jnp.float32), len(seeds))} if sweep else {}
+    swept_rows = {sweep[0]: jnp.repeat(jnp.asarray(sweep[1], jnp.float32), len(seeds))} if sweep else {}
     t_start = time.time()
     timings = {}
 
@@ -817,7 +819,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      time_limit_s=max(cfg.time_limit - (time.time() - t_start), 1.0) if cfg.time_limit else 0.0,
                      eval_reserve_s=float(cfg.eval_reserve))
     t0 = time.time()
-    res = train(init_fn, step_fn, data, tc, seeds * V, hparams=(data_rows(n, S), swept),
+    res = train(init_fn, step_fn, data, tc, seeds * V, hparams=(data_rows(n, S), swept_rows),
                 run_dir=os.path.join(run_dir, RL_STAGE_DIR), eval_fn=eval_fn, mesh=_mesh(cfg, n))
     timings["offline_rl_s"] = time.time() - t0
     timings["eval_s_each"] = eval_seconds
@@ -960,8 +962,8 @@ def stored_result(path: str, config: dict, ignore: Sequence[str] = (), done: Cal
 def finished_run(cfg: OfflineConfig) -> list[tuple[str, dict]] | None:
     """[(path, payload)] of `cfg`'s results file (one per value with --sweep) if each records this
     very run (same run dir, every setting but those in `_NOT_RESULTS`) trained to --num-updates,
-    and the run dir still holds its checkpoint; else None. Such a call has nothing to train or evaluate: `run` returns the
-    stored payload. A larger --num-updates trains on; another --eval-episodes or --eval-seed
+    and the run dir still holds its checkpoint; else None. Such a call has nothing to train or
+    evaluate: `run` returns the stored payload. A larger --num-updates trains on; another --eval-episodes or --eval-seed
     evaluates the final policy again. A results file with no run behind it (a fresh clone's
     tracked results, a deleted run dir) is not a finished run: the call trains from scratch."""
     from opal_jax.envs.registry import parse_name
