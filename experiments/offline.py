@@ -847,7 +847,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
 
     common = {"res": res, "curves": curves, "final": final, "critic": critic, "wall": wall, "timings": timings,
               "lcfg": lcfg, "hp": hp, "extra": extra, "data_meta": data_meta, "spec": spec, "run_dir": run_dir,
-              "argv": argv, "maze": spec.maze}
+              "argv": argv}
     tags = result_tags(cfg)
     if sweep is None:
         return _write_results(cfg, tags[0], list(range(n)), None, common)
@@ -894,7 +894,7 @@ def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple |
     success = [c["curves"]["success"][i] for i in runs]
     title = f"{spec.dataset_name} {tag}: {100 * np.mean(final_success):.1f} +- {100 * np.std(final_success):.1f}%"
     curve_png = plot_curves(os.path.join(results_dir, f"{tag}_curve.png"), steps_eval, success, title)
-    heat_png = plot_visitation(os.path.join(results_dir, f"{tag}_heatmap.png"), c["maze"],
+    heat_png = plot_visitation(os.path.join(results_dir, f"{tag}_heatmap.png"), spec.maze,
                                np.asarray(final["xy"])[runs], np.asarray(final["steps"])[runs], title)
     steps_to_success = [float(np.mean(final["steps"][i][final["success"][i] > 0])) if np.any(final["success"][i] > 0)
                         else None for i in runs]

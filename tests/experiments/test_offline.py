@@ -165,7 +165,7 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
 def test_a_sweep_trains_each_value_with_every_seed_in_one_jit_and_each_equals_its_solo_run(tmp_path, capsys):
     """--sweep cql_weight=0.5,5 with seeds 0, 1 (fixed weight): four runs in one jit, one results file per value.
     The weight-5 file equals the plain run with --cql-weight 5 (same seeds, keys and batches);
-    the two values' critics differ; the same command again is a finished run."""
+    each run's critic loss carries its own weight; the same command again is a finished run."""
     from opal_jax.cli import main as cli
 
     data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
