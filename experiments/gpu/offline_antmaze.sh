@@ -15,7 +15,9 @@
 # Results, logs and the training CSVs come back as tarballs in $OUT (seed 0's primitives too,
 # ~10 MB). PRETRAIN_INIT=DIR starts that pretraining from saved primitives (carried in: an earlier
 # call's primitives_seed0.tgz, unpacked) instead of random weights. PRETRAIN_CKPT: checkpoint
-# interval of that run (25000 updates). A PLAN item TAG=METHOD:SECONDS runs METHOD with
+# interval of that run (25000 updates). PRETRAIN_ARGS: more `pretrain` flags (e.g. "--decoder-layers 3
+# --decoder-hidden 256"), with PRETRAIN_NAME (default opal) naming its run dir, runs/gpu/<env>/<NAME>,
+# so other primitives never resume the default run. A PLAN item TAG=METHOD:SECONDS runs METHOD with
 # `--tag TAG` and the extra flags in $ARGS_TAG (results/<env>/TAG.json, run dir runs/gpu/<env>/TAG),
 # e.g. ARGS_cql_opal_r1="--reward-scale 1 --reward-shift -1" and "cql_opal_r1=cql_opal:300".
 # With --sweep NAME=V1,V2 in $ARGS_TAG the item trains every value with the 4 seeds in one jit
@@ -62,16 +64,16 @@ DATA=$(data_file "$ENV")
 ensure_data "$ENV"
 echo "data ready after $(since) s"
 RUNS=$(runs_dir "$ENV")
-OPAL_DIR=$RUNS/opal; PRIM_ARGS=""
+OPAL_DIR=$RUNS/${PRETRAIN_NAME:-opal}; PRIM_ARGS=""
 if [ -n "${PRIMITIVES:-}" ]; then
   PRIM_ARGS="--primitives $PRIMITIVES"
 elif [ -n "${PRETRAIN:-}" ]; then
   PSEEDS=${PRETRAIN_SEEDS:-0,1,2,3}
   [ -f "$OPAL_DIR/summary.json" ] || python3 -m opal_jax pretrain --dataset "$DATA" --seeds "$PSEEDS" --paper \
-    --batch-size 256 ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
+    --batch-size 256 ${PRETRAIN_INIT:+--init-from "$PRETRAIN_INIT"} ${PRETRAIN_ARGS:-} --num-updates "${PRETRAIN##*:}" --time-limit "${PRETRAIN%%:*}" --log-every 1000 \
     --eval-every 10000 --checkpoint-every ${PRETRAIN_CKPT:-25000} --no-plots --no-progress --run-dir "$OPAL_DIR" \
-    > "runs/gpu/logs/${RUNS##*/}_pretrain.log" 2>&1
-  tail -5 "runs/gpu/logs/${RUNS##*/}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4
+    > "runs/gpu/logs/${RUNS##*/}_${OPAL_DIR##*/}_pretrain.log" 2>&1
+  tail -5 "runs/gpu/logs/${RUNS##*/}_${OPAL_DIR##*/}_pretrain.log"; cat "$OPAL_DIR/summary.json" | head -4
   PRIM_ARGS="--primitives $OPAL_DIR"; [ "$PSEEDS" = 0 ] && PRIM_ARGS="--primitives $OPAL_DIR/primitives/seed_0"
   tar czf "$OUT/primitives_seed0.tgz" "$OPAL_DIR/primitives/seed_0" "$OPAL_DIR"/*.csv "$OPAL_DIR"/*.json
 fi

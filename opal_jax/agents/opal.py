@@ -58,6 +58,10 @@ class OPALConfig:
     """The primitive policy sees obs[decoder_obs_from:] only: 2 hides AntMaze's xy (obs[0:2]), so a
     primitive acts the same wherever it is, as the data's controller does (it sees the 27-d body
     state and the waypoint's direction). 0 (the paper): the whole state. Encoder and prior see it all."""
+    decoder_hidden: int | None = None
+    """Width of the primitive policy's MLP layers; None: H (`hidden`, the paper's)."""
+    decoder_layers: int = 2
+    """Hidden layers of the primitive policy's MLP (paper: 2)."""
     shuffle_encoder_time: bool = False
     """Control experiment: permute the encoder's input steps at random in every window (the
     decoder still sees them in order). Removes the temporal order the encoder may use."""
@@ -67,6 +71,11 @@ class OPALConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ConfigError(f"OPALConfig.{name} must be a positive int, got {v!r}")
+        for name in ("decoder_hidden", "decoder_layers"):
+            v = getattr(self, name)
+            if not (v is None and name == "decoder_hidden") and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ConfigError(f"OPALConfig.{name} must be a positive int{' or None' if name == 'decoder_hidden' else ''}, "
+                                  f"got {v!r}")
         if (isinstance(self.decoder_obs_from, bool) or not isinstance(self.decoder_obs_from, int)
                 or not 0 <= self.decoder_obs_from < self.obs_dim):  # after obs_dim's own check
             raise ConfigError(f"OPALConfig.decoder_obs_from must be an int in [0, obs_dim={self.obs_dim}), "
@@ -123,7 +132,8 @@ def prior_net(cfg: OPALConfig) -> Prior:
 
 def decoder_net(cfg: OPALConfig):
     cls = AutoregressivePrimitivePolicy if cfg.autoregressive else PrimitivePolicy
-    return cls(cfg.hidden, cfg.act_dim, cfg.action_dist, cfg.action_low, cfg.action_high)
+    return cls(cfg.decoder_hidden or cfg.hidden, cfg.act_dim, cfg.action_dist, cfg.action_low, cfg.action_high,
+               layers=cfg.decoder_layers)
 
 
 def decoder_obs(cfg: OPALConfig, obs):

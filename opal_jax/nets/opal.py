@@ -134,16 +134,18 @@ def _dim_bound(bound, i):
 
 
 class PrimitivePolicy(nn.Module):
-    """pi(a | s, z): MLP 2 x H on [s, z], per-dimension independent action distribution."""
+    """pi(a | s, z): MLP `layers` x H (paper: 2 x H) on [s, z], per-dimension independent action
+    distribution."""
 
     hidden: int
     act_dim: int
     action_dist: ActionDist = "clipped"
     low: float = -1.0
     high: float = 1.0
+    layers: int = 2
 
     def setup(self):
-        self.trunk = MLP((self.hidden, self.hidden))
+        self.trunk = MLP((self.hidden,) * self.layers)
         self.head = GaussianHead(self.act_dim)
 
     def dist(self, obs, z):
@@ -173,10 +175,11 @@ class AutoregressivePrimitivePolicy(nn.Module):
     low: float = -1.0
     high: float = 1.0
     head_hidden: int | None = None
+    layers: int = 2
 
     def setup(self):
         width = self.head_hidden or self.hidden
-        self.trunk = MLP((self.hidden, self.hidden))
+        self.trunk = MLP((self.hidden,) * self.layers)
         self.dim_mlps = [MLP((width,)) for i in range(self.act_dim)]
         self.dim_heads = [GaussianHead(1) for i in range(self.act_dim)]
 

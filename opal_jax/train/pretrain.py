@@ -76,6 +76,10 @@ class PretrainConfig:
     decoder_obs_from: int = 0
     """The primitive policy sees obs[decoder_obs_from:] only (2: AntMaze without xy; 0: the whole
     state, the paper's). `OPALConfig.decoder_obs_from`."""
+    decoder_hidden: int | None = None
+    """Width of the primitive policy's layers (None: H, the paper's). `OPALConfig.decoder_hidden`."""
+    decoder_layers: int = 2
+    """Hidden layers of the primitive policy (paper: 2). `OPALConfig.decoder_layers`."""
     lr: float = 1e-3
     """Adam learning rate."""
     beta: float = 0.1
@@ -108,7 +112,8 @@ class PretrainConfig:
             obs_dim=obs_dim, act_dim=act_dim, c=self.c, latent_dim=self.latent_dim, hidden=hidden,
             gru_layers=layers, batch_size=self.batch_size, autoregressive=self.autoregressive,
             action_dist=self.action_dist, action_low=action_low, action_high=action_high,
-            grad_clip=self.grad_clip, decoder_obs_from=self.decoder_obs_from)
+            grad_clip=self.grad_clip, decoder_obs_from=self.decoder_obs_from,
+            decoder_hidden=self.decoder_hidden, decoder_layers=self.decoder_layers)
 
 
 def action_bounds(dataset) -> tuple[Any, Any]:

@@ -125,6 +125,22 @@ def test_decoder_obs_from_hides_the_leading_state_dims_from_the_primitive_policy
             opal.OPALConfig(**{**CFG.__dict__, "decoder_obs_from": bad})
 
 
+def test_decoder_size_sets_only_the_primitive_policys_layers_and_old_configs_keep_the_paper_decoder():
+    wide = opal.OPALConfig(**{**CFG.__dict__, "decoder_hidden": 24, "decoder_layers": 3})
+    params = _init(jax.random.key(0), wide).params
+    trunk = params["decoder"]["trunk"]
+    assert sorted(trunk) == ["hidden_0", "hidden_1", "hidden_2"]
+    assert [trunk[f"hidden_{i}"]["kernel"].shape for i in range(3)] == [(3 + 4, 24), (24, 24), (24, 24)]
+    assert params["prior"]["mlp"]["hidden_0"]["kernel"].shape == (3, 16)  # the prior keeps H
+    paper = _init(jax.random.key(0), CFG).params["decoder"]["trunk"]  # the defaults: 2 x H, as before
+    assert [paper[k]["kernel"].shape for k in sorted(paper)] == [(3 + 4, 16), (16, 16)]
+    state, m = jax.jit(opal.update, static_argnums=3)(_init(jax.random.key(0), wide), _batch(), jax.random.key(1), wide)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    for name, bad in (("decoder_hidden", 0), ("decoder_hidden", 2.5), ("decoder_layers", 0), ("decoder_layers", None)):
+        with pytest.raises(ConfigError, match=name):
+            opal.OPALConfig(**{**CFG.__dict__, name: bad})
+
+
 def test_autoregressive_policy_is_causal_over_action_dims():
     cfg = opal.OPALConfig(obs_dim=3, act_dim=3, c=3, latent_dim=4, hidden=16, gru_layers=1, autoregressive=True)
     net = opal.decoder_net(cfg)

@@ -23,7 +23,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
 # the scripts' settings, dropped from the caller's environment so each test sets its own
-_SCRIPT_VARS = ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRETRAIN_SEEDS", "PRIMITIVES", "EVAL_AGAIN",
+_SCRIPT_VARS = ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRETRAIN_SEEDS", "PRETRAIN_ARGS", "PRETRAIN_NAME",
+                "PRIMITIVES", "EVAL_AGAIN",
                 "EVAL_EVERY", "OUT", "JAX_COMPILATION_CACHE_DIR")
 
 
@@ -227,6 +228,26 @@ def test_plan_loop_builds_each_items_flags_and_eval_again_reevaluates(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert not [c for c in calls if c[2:3] in (["data"], ["pretrain"])]
     assert len(_offline_calls(calls)) == 1
+
+
+def test_pretrain_args_reach_pretrain_and_pretrain_name_keeps_its_own_run(tmp_path):
+    """PRETRAIN_ARGS go to `pretrain`; PRETRAIN_NAME gives those primitives their own run dir,
+    handed to cql_opal, so a default pretraining on the same warm machine is not resumed."""
+    proc, calls = run_recorded(tmp_path, "cql_opal_d=cql_opal:100", PRETRAIN="50:1000", PRETRAIN_SEEDS="0",
+                               PRETRAIN_ARGS="--decoder-layers 3 --decoder-hidden 256", PRETRAIN_NAME="opal_dec3")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    pre = [c for c in calls if c[2:3] == ["pretrain"]]
+    assert len(pre) == 1
+    assert (_value(pre[0], "--decoder-layers"), _value(pre[0], "--decoder-hidden")) == ("3", "256")
+    run = "runs/gpu/antmaze-medium-diverse/opal_dec3"
+    assert _value(pre[0], "--run-dir") == run
+    (opal,) = _offline_calls(calls)
+    assert _value(opal, "--primitives") == run + "/primitives/seed_0"
+    # the default name on the same machine pretrains again (its own dir), without the extra flags
+    proc, calls = run_recorded(tmp_path, "cql_opal_d=cql_opal:100", PRETRAIN="50:1000", PRETRAIN_SEEDS="0")
+    pre = [c for c in calls if c[2:3] == ["pretrain"]]
+    assert len(pre) == 1 and "--decoder-layers" not in pre[0]
+    assert _value(pre[0], "--run-dir") == "runs/gpu/antmaze-medium-diverse/opal"
 
 
 def test_eval_again_finds_a_sweep_items_step_in_its_per_value_files(tmp_path):

@@ -129,6 +129,33 @@ def test_init_from_starts_every_seed_at_the_saved_weights(tmp_path):
                     progress=False, val_fraction=0.0)
 
 
+def test_decoder_size_flags_reach_the_saved_primitives_and_old_files_load_as_the_paper_decoder(tmp_path):
+    data = _write_npz(str(tmp_path / "tiny.npz"))
+    run = str(tmp_path / "run")
+    assert pt.main(["--dataset", data, "--num-updates", "5", "--run-dir", run, "--decoder-hidden", "24",
+                    "--decoder-layers", "3", "--no-plots"] + TINY) == 0
+    prim = P.Primitives.load(os.path.join(run, "primitives", "seed_0"))
+    assert (prim.config.hidden, prim.config.decoder_hidden, prim.config.decoder_layers) == (16, 24, 3)
+    assert prim.params["decoder"]["trunk"]["hidden_2"]["kernel"].shape == (24, 24)
+    obs = jnp.zeros((4, 3))
+    assert P.decode(prim, obs, jnp.zeros((4, 4))).shape == (4, 2)
+    # a file from before these fields (no decoder_* keys) is the paper's 2 x H decoder
+    plain = pt.pretrain(data, num_updates=5, c=3, hidden=16, latent_dim=4, batch_size=8, log_every=5,
+                        progress=False, val_fraction=0.0)
+    path = plain.save(str(tmp_path / "old"))
+    meta = json.load(open(os.path.join(path, "config.json")))
+    for k in ("decoder_hidden", "decoder_layers"):
+        del meta["config"][k]
+    json.dump(meta, open(os.path.join(path, "config.json"), "w"))
+    old = P.Primitives.load(path)
+    assert (old.config.decoder_hidden, old.config.decoder_layers) == (None, 2)
+    np.testing.assert_array_equal(np.asarray(P.decode(old, obs, jnp.ones((4, 4)))),
+                                  np.asarray(P.decode(plain, obs, jnp.ones((4, 4)))))
+    with pytest.raises(ConfigError, match="decoder_layers"):  # other networks than the saved ones
+        pt.pretrain(data, num_updates=5, init_from=path, c=3, hidden=16, latent_dim=4, batch_size=8,
+                    log_every=5, decoder_layers=3, progress=False, val_fraction=0.0)
+
+
 def test_cut_flips_trains_on_the_upright_part_of_ant_episodes(tmp_path):
     rng = np.random.default_rng(0)
     obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
