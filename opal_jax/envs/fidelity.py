@@ -33,6 +33,15 @@ This separates two causes of flipping: if the posterior latents keep the ant upr
 primitive policy is stable and the choice of z is what flips it; if they flip it too, the
 primitive policy is unstable whatever picks z.
 
+With `--oracle-episodes N` it plays N whole evaluation episodes with z chosen by an oracle
+(`oracle_episodes`): every c steps the data's own planner + controller is run c steps ahead
+from the current state (in a copy of the simulation, its mean action), the encoder's posterior
+mean of that planned window is the z, and the primitive policy's mode acts for the c steps. The
+controller itself plays the same episodes (same resets, goals and waypoint noise) for reference.
+This is the ceiling of what a task policy can get from the primitives when it picks a z that
+fits the state: if the oracle succeeds and stays upright where the task policy does not, the
+choice of z, not the primitive policy, is what fails.
+
 `python -m opal_jax primitives check --primitives DIR --dataset FILE --env NAME` prints the
 summary (medians and means) and writes it as JSON with `--out`.
 """
@@ -173,6 +182,75 @@ def prior_episodes(prim: P.Primitives, env, num_episodes: int, seed: int = 0,
     return out
 
 
+def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_episodes: int, seed: int = 0,
+                    horizon: int | None = None, *, planner=None, encode_fn=None, decode_fn=None) -> dict[str, float]:
+    """Whole episodes of `env` (its reset, goal, horizon) with z from the oracle of the module
+    docstring, and the same episodes driven by `controller` alone. -> {'oracle_episodes',
+    'oracle_success', 'controller_success'} and, for envs with `upside_down` (the ant),
+    {'oracle_flipped', 'controller_flipped'}: fractions of the episodes (flipped: ended on the
+    back). `planner`: the env maze's (default). `encode_fn(prim, obs_seq, act_seq) -> z` and
+    `decode_fn(prim, obs, z) -> action` default to the encoder's posterior mean and the primitive
+    policy's mode (tests swap in ones with known answers)."""
+    from opal_jax.envs.planner import Planner
+
+    if num_episodes < 1:
+        raise ConfigError(f"oracle episodes: num_episodes={num_episodes} must be >= 1")
+    horizon = int(horizon or getattr(env, "horizon", 0))
+    if horizon < 1:
+        raise ConfigError("oracle episodes: horizon unknown (the env has no .horizon)")
+    planner = planner or Planner.build(env.maze)
+    encode_fn = encode_fn or (lambda p, o, a: P.encode(p, o, a))
+    decode_fn = decode_fn or (lambda p, o, z: P.decode(p, o, z))
+    c, windows = prim.c, -(-horizon // prim.c)
+
+    def teacher(s, goal, key):
+        return controller(controller_params, s.obs, planner.waypoint(s.obs[:2], goal, key), key)
+
+    def episode(prim, key, oracle: bool):
+        k_reset, k_run = jax.random.split(key)
+        s = env.reset(k_reset)
+        goal = s.info["goal"]
+
+        def window(carry, k):
+            s, done, succeeded, t = carry
+            keys = jax.random.split(k, c)  # the same waypoint noise for the look-ahead and the act
+            if oracle:
+                def ahead(ss, kk):
+                    a = teacher(ss, goal, kk)
+                    return env.step(ss, a), (ss.obs, a)
+
+                _, (obs_seq, act_seq) = jax.lax.scan(ahead, s, keys)
+                z = encode_fn(prim, obs_seq, act_seq)
+
+            def act(inner, kk):
+                s, done, succeeded, t = inner
+                a = decode_fn(prim, s.obs, z) if oracle else teacher(s, goal, kk)
+                nxt = env.step(s, a)
+                alive = (done <= 0) & (t < horizon)
+                s = jax.tree.map(lambda x, y: jnp.where(alive, x, y), nxt, s)
+                succeeded = jnp.maximum(succeeded, jnp.where(alive, nxt.metrics["success"], 0.0))
+                done = jnp.where(alive, nxt.done, done)
+                return (s, done, succeeded, t + 1), None
+
+            carry, _ = jax.lax.scan(act, (s, done, succeeded, t), keys)
+            return carry, None
+
+        c0 = (s, s.done, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+        (s, _, succeeded, _), _ = jax.lax.scan(window, c0, jax.random.split(k_run, windows))
+        flipped = env.upside_down(s.obs).astype(jnp.float32) if hasattr(env, "upside_down") else jnp.zeros(())
+        return succeeded, flipped
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
+    out: dict[str, float] = {"oracle_episodes": int(num_episodes)}
+    for name, oracle in (("oracle", True), ("controller", False)):
+        run = jax.jit(jax.vmap(functools.partial(episode, oracle=oracle), in_axes=(None, 0)))
+        succeeded, flipped = jax.device_get(run(prim, keys))  # prim an argument, not folded constants
+        out[f"{name}_success"] = float(np.mean(np.asarray(succeeded) > 0))
+        if hasattr(env, "upside_down"):
+            out[f"{name}_flipped"] = float(np.mean(flipped))
+    return out
+
+
 def held_out_episodes(dataset, steps: int, num_episodes: int, val_fraction: float = PretrainConfig.val_fraction,
                       split_seed: int = PretrainConfig.split_seed):
     """(held-out Dataset, start rows in it) of up to `num_episodes` evenly spaced episodes of the
@@ -260,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also re-play this many held-out episodes from their start states, z from the encoder "
                              "and from the prior (0: none)")
     parser.add_argument("--replay-steps", type=int, default=1000, help="steps of each re-played episode")
+    parser.add_argument("--oracle-episodes", type=int, default=0,
+                        help="also play this many whole evaluation episodes with z encoded from the data's "
+                             "controller planned c steps ahead, and the controller alone on the same episodes (0: none)")
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.num_windows < 1:
@@ -268,8 +349,10 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--prior-episodes {args.prior_episodes} must be >= 0")
     if args.replay_episodes < 0:
         raise ConfigError(f"--replay-episodes {args.replay_episodes} must be >= 0")
+    if args.oracle_episodes < 0:
+        raise ConfigError(f"--oracle-episodes {args.oracle_episodes} must be >= 0")
     from opal_jax.data.loaders import load_dataset
-    from opal_jax.envs.registry import integrator_label, make_env, resolve_integrator
+    from opal_jax.envs.registry import integrator_label, make_controller, make_env, resolve_integrator
 
     prim = P.Primitives.load(args.primitives)
     # the physics the dataset was collected with: the re-plays compare with its recorded states
@@ -282,6 +365,9 @@ def main(argv: list[str] | None = None) -> int:
                                        args.val_fraction, args.split_seed))
     if args.prior_episodes:
         summary.update(prior_episodes(prim, make_env(args.env, integrator=integrator), args.prior_episodes))
+    if args.oracle_episodes:
+        summary.update(oracle_episodes(prim, make_env(args.env, integrator=integrator), *make_controller(args.env),
+                                       args.oracle_episodes))
     summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env,
                    integrator=integrator_label(args.env, integrator))
     text = json.dumps(summary, indent=1)

@@ -122,6 +122,35 @@ def test_prior_episodes_report_rates_and_flips(setup):
 
 
 
+def test_oracle_episodes_known_answers():
+    """c = 1 with z = the planned action and a decoder that plays z: the oracle is the controller,
+    so both report the same rates; a decoder that ignores z (the ball stays put) never succeeds;
+    the real encoder/decoder path runs and reports rates; an upside-down test reports flips."""
+    from opal_jax.envs.controllers import PointPD
+
+    env = make_env("pointmaze-umaze")
+    cfg = OPALConfig(obs_dim=4, act_dim=2, c=1, latent_dim=2, hidden=8, gru_layers=1)
+    prim = P.Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
+    first_action = lambda p, obs_seq, act_seq: act_seq[0]  # noqa: E731
+    play_z = lambda p, obs, z: z  # noqa: E731
+    out = fidelity.oracle_episodes(prim, env, PointPD(), None, 4, horizon=150, encode_fn=first_action, decode_fn=play_z)
+    assert out["oracle_episodes"] == 4
+    assert out["controller_success"] == 1.0  # PD + planner reach the umaze goal within 150 steps
+    assert out["oracle_success"] == out["controller_success"]
+    still = fidelity.oracle_episodes(prim, env, PointPD(), None, 4, horizon=150, encode_fn=first_action,
+                                     decode_fn=lambda p, obs, z: jnp.zeros(2))
+    assert still["oracle_success"] == 0.0 and still["controller_success"] == 1.0
+    cfg5 = OPALConfig(obs_dim=4, act_dim=2, c=C, latent_dim=2, hidden=8, gru_layers=1)
+    tipping = make_env("pointmaze-umaze")
+    tipping.upside_down = lambda obs: obs[..., 0] < 100.0  # 'on its back' everywhere
+    real = fidelity.oracle_episodes(P.Primitives(params=init_params(jax.random.key(0), cfg5), config=cfg5), tipping,
+                                    PointPD(), None, 2, horizon=23)  # 23: the last window is cut at the horizon
+    assert 0.0 <= real["oracle_success"] <= 1.0 and real["oracle_flipped"] == 1.0 and real["controller_flipped"] == 1.0
+    assert "oracle_flipped" not in out
+    with pytest.raises(ConfigError):
+        fidelity.oracle_episodes(prim, env, PointPD(), None, 0)
+
+
 def test_replay_episodes_known_answers(setup):
     """Episodes recorded with latents the check does not know: the recorded actions re-play them
     exactly (the simulation is deterministic), and the `posterior` and `prior` ways equal stepping
