@@ -154,7 +154,12 @@ class OfflineConfig:
     eval_policy: str = "mode"
     """how the evaluated policy acts: 'mode' (the default; CQL+OPAL's task policy picks the mode of
     z every c steps) or 'sample' (it draws z ~ pi_psi(z|s), as the paper's "Act" step reads; flat
-    policies sample their actions). Logged as eval/success_sampled, so a run's two curves stay apart."""
+    policies sample their actions). Logged as eval/success_sampled, so a run's two curves stay apart.
+    'prior_q' (CQL+OPAL only; not the paper's): every c steps --eval-candidates latents drawn from
+    the prior rho(z|s), clipped to the task policy's box, and the one the critic rates highest (min
+    of the twin Qs), an EMaQ-style choice that keeps z where the data's latents are; eval/success_prior_q."""
+    eval_candidates: int = 16
+    """latents drawn from the prior per choice under --eval-policy prior_q."""
     log_every: int | None = None
     """updates per jitted chunk (training metrics averaged over it)."""
     run_dir: str | None = None
@@ -178,7 +183,7 @@ class OfflineConfig:
 
 # settings that do not enter the trained state: a run dir resumes under any of them (a larger
 # --num-updates continues the run)
-_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "eval_policy", "save_dataset", "run_dir",
+_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "eval_policy", "eval_candidates", "save_dataset", "run_dir",
                  "results_dir", "tag", "time_limit", "eval_reserve", "devices", "progress")
 # settings that change neither the trained state nor its evaluation: a finished run called again
 # under any of them is skipped (`finished_run`)
@@ -213,6 +218,11 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         raise ConfigError(f"--z-mode must be 'mean' or 'sample', got {out.z_mode!r}")
     if out.eval_policy not in EVAL_POLICIES:
         raise ConfigError(f"--eval-policy must be one of {EVAL_POLICIES}, got {out.eval_policy!r}")
+    if out.eval_policy == "prior_q" and out.method not in ("cql_opal", "cql_opal_c1"):
+        raise ConfigError(f"--eval-policy prior_q needs primitives and a critic (cql_opal, cql_opal_c1), "
+                          f"not --method {out.method}")
+    if isinstance(out.eval_candidates, bool) or not isinstance(out.eval_candidates, int) or out.eval_candidates < 1:
+        raise ConfigError(f"--eval-candidates must be an int >= 1, got {out.eval_candidates!r}")
     if out.z_bound not in ("tanh", "none"):
         raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
     # the ant integrator for generated data and evaluation (None = Euler): the flag or the dataset's
@@ -295,13 +305,33 @@ def parse_sweep(cfg: OfflineConfig) -> tuple[str, tuple[float, ...]] | None:
     return name, values
 
 
-EVAL_POLICIES = ("mode", "sample")
+EVAL_POLICIES = ("mode", "sample", "prior_q")
 
 
 def eval_metric_suffix(eval_policy: str) -> str:
-    """'' for the mode (eval/success), '_sampled' for --eval-policy sample (eval/success_sampled):
-    a run evaluated both ways keeps the two curves apart in its eval CSV."""
-    return "" if eval_policy == "mode" else "_sampled"
+    """'' for the mode (eval/success), '_sampled' for --eval-policy sample (eval/success_sampled),
+    '_prior_q' for prior_q: a run evaluated several ways keeps its curves apart in its eval CSV."""
+    return {"mode": "", "sample": "_sampled"}.get(eval_policy, f"_{eval_policy}")
+
+
+@functools.lru_cache(maxsize=16)
+def prior_q_act(lcfg, prim_config, candidates: int):
+    """act(p, obs, key) of --eval-policy prior_q, p = (critic params, the task policy's bound of z,
+    prior params): `candidates` latents z ~ rho(z | obs), clipped to [-bound, bound], and the one
+    with the highest min-over-twins Q(obs, z). Memoised, so its evaluator compiles once."""
+    from opal_jax.agents import cql, opal
+
+    _, critic = cql.networks(lcfg)
+
+    def act(p, obs, key):
+        critic_params, bound, prior_params = p
+        mu, log_std = opal.prior({"prior": prior_params}, prim_config, obs)
+        z = mu + jnp.exp(log_std) * jax.random.normal(key, (candidates,) + mu.shape, mu.dtype)
+        z = jnp.clip(z, -bound, bound)
+        q = cql._q_min(critic, critic_params, jnp.broadcast_to(obs, (candidates,) + obs.shape), z)
+        return z[jnp.argmax(q)]
+
+    return act
 
 
 RL_STAGE_DIR = "offline"
@@ -611,13 +641,14 @@ def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
     from opal_jax.envs.registry import parse_name
 
     return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config, cfg.integrator,
-                      cfg.eval_policy == "sample")
+                      cfg.eval_policy != "mode")
 
 
 @functools.lru_cache(maxsize=16)
 def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None, sample: bool = False):
     """`make_evaluator`, memoised on (env, episodes, act, primitive config): `act` comes from
-    `_learner_fns`, so the same setting gets the same jitted evaluator back."""
+    `_learner_fns` (or `prior_q_act`), so the same setting gets the same jitted evaluator back.
+    `sample`: `act` gets a key (it samples), else None (the mode)."""
     from opal_jax.envs import eval as ev
     from opal_jax.envs.registry import make_env
 
@@ -781,10 +812,19 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         data = hi
         step_fn = stacked_step_fn(update_fn, int(cfg.batch_size))
         S = hi.z.shape[0]
-        evaluate, env = make_evaluator(cfg, act, prim_config=prims[0].config)
         from opal_jax.envs.hierarchical import HierarchicalParams
 
-        eval_params = lambda state: HierarchicalParams(task=actor_of(state.learner), primitive=decoders)
+        if cfg.eval_policy == "prior_q":  # the critic picks among prior samples; the actor is not used
+            priors = _stack([p.params["prior"] for p in prims])
+            if len(prims) != len(seeds):  # one shared set: a copy per seed, as the decoders
+                priors = jax.tree.map(lambda x: jnp.repeat(x, len(seeds), 0), priors)
+            priors = jax.tree.map(lambda x: jnp.tile(x, (V,) + (1,) * (x.ndim - 1)), priors)
+            act = prior_q_act(lcfg, prims[0].config, int(cfg.eval_candidates))
+            eval_params = lambda state: HierarchicalParams(
+                task=(state.learner.critic_params, state.learner.hparams.action_scale, priors), primitive=decoders)
+        else:
+            eval_params = lambda state: HierarchicalParams(task=actor_of(state.learner), primitive=decoders)
+        evaluate, env = make_evaluator(cfg, act, prim_config=prims[0].config)
         extra.update(z_scale=[z_scales[int(r)] for r in data_rows(n, len(z_scales))],
                      num_windows=int(hi.observations.shape[0]),
                      high_level_discount=float(cfg.discount ** cfg.c),

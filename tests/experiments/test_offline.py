@@ -30,7 +30,9 @@ def test_presets_fill_unset_flags_and_user_flags_win():
 
 @pytest.mark.parametrize("argv", [["--method", "sac"], ["--seeds", "1,1"], ["--z-mode", "median"],
                                   ["--num-updates", "0"], ["--time-limit", "-5"], ["--eval-reserve", "-1"],
-                                  ["--eval-policy", "mean"], ["--discount", "1.0"], ["--discount", "0"]])
+                                  ["--eval-policy", "mean"], ["--discount", "1.0"], ["--discount", "0"],
+                                  ["--method", "cql", "--eval-policy", "prior_q"],
+                                  ["--method", "cql_opal", "--eval-policy", "prior_q", "--eval-candidates", "0"]])
 def test_bad_flags_raise_config_error(argv):
     with pytest.raises(ConfigError):
         offline.resolve(offline.parse_args(argv))
@@ -158,6 +160,18 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert bc["integrator"] is None and bc["config"]["integrator"] is None  # the ball has no integrator choice
     md = table.render(res)
     assert "| pointmaze-umaze-diverse |" in md and "BC" in md and "cql_opal_z2" in md
+
+    # the finished CQL+OPAL run evaluated again with z picked by the critic among prior samples
+    res2 = str(tmp_path / "results_prior_q")
+    assert cli(["offline", "--method", "cql_opal", "--seeds", "0,1", "--c", "4", "--latent-dim", "2",
+                "--pretrain-updates", "10", "--pretrain-batch", "8", "--pretrain-hidden", "8",
+                "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common,
+                "--eval-policy", "prior_q", "--eval-candidates", "4", "--results-dir", res2]) == 0
+    pq = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "cql_opal_z2.json")))
+    assert pq["eval_policy"] == "prior_q" and pq["config"]["eval_candidates"] == 4
+    assert pq["updates_done"] == 20 and pq["curves"]["step"] == [20]
+    assert all(0.0 <= x <= 1.0 for x in pq["final_success"]) and len(pq["final_success"]) == 2
+    assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "cql_opal_z2.json"))) == out
 
 
 @pytest.mark.slow
@@ -455,6 +469,35 @@ def test_act_takes_the_mode_without_a_key_and_samples_in_the_box_with_one(method
     assert np.abs(drawn).max() <= bound + 1e-5 and np.abs(mode).max() <= bound + 1e-5
     assert np.abs(drawn - mode).mean() > 0.05  # really drawn (a fresh policy's std is ~1)
     assert np.abs(np.mean(drawn - mode)) < 0.1 * bound  # around the mode, not off to one side
+
+
+def test_prior_q_picks_the_prior_sample_the_critic_rates_highest_inside_the_box():
+    """--eval-policy prior_q: the z returned is one of the K prior samples (the same draws under
+    the same key), clipped to the task policy's bound, and no other sample has a higher min-Q."""
+    import jax.numpy as jnp
+
+    from opal_jax.agents import cql, opal
+
+    cfg = offline.resolve(offline.parse_args(["--method", "cql_opal", "--actor-hidden", "8", "--critic-hidden", "8",
+                                              "--batch-size", "16", "--latent-dim", "2"]))
+    init, _, _, _, lcfg, _ = offline.build_learner(cfg, 3, 2, latent=True, z_scales=[0.7])
+    state = init(jax.random.PRNGKey(0), 0)
+    pcfg = opal.OPALConfig(obs_dim=3, act_dim=2, c=4, latent_dim=2, hidden=8, gru_layers=1)
+    prior = opal.init_params(jax.random.key(1), pcfg)["prior"]
+    K = 32
+    act = offline.prior_q_act(lcfg, pcfg, K)
+    assert offline.prior_q_act(lcfg, pcfg, K) is act  # memoised: one evaluator compile per setting
+    obs, key = jnp.asarray([0.3, -1.2, 2.0]), jax.random.PRNGKey(5)
+    z = np.asarray(act((state.critic_params, state.hparams.action_scale, prior), obs, key))
+    mu, log_std = opal.prior({"prior": prior}, pcfg, obs)
+    cands = np.clip(np.asarray(mu + jnp.exp(log_std) * jax.random.normal(key, (K, 2))), -0.7, 0.7)
+    _, critic = cql.networks(lcfg)
+    q = np.asarray(cql._q_min(critic, state.critic_params, jnp.broadcast_to(obs, (K, 3)), jnp.asarray(cands)))
+    assert np.abs(z).max() <= 0.7 + 1e-6
+    i = int(np.argmin(np.abs(cands - z).sum(-1)))
+    np.testing.assert_allclose(z, cands[i], atol=1e-6)  # one of the draws ...
+    assert q[i] >= q.max() - 1e-5  # ... the best-rated one
+    assert len({tuple(np.round(c, 5)) for c in cands}) > 1 and q.max() > q.min()  # a real choice
 
 
 def test_the_same_setting_builds_the_same_functions_so_a_resume_reuses_its_compilation():
