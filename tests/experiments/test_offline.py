@@ -172,6 +172,14 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert pq["updates_done"] == 20 and pq["curves"]["step"] == [20]
     assert all(0.0 <= x <= 1.0 for x in pq["final_success"]) and len(pq["final_success"]) == 2
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "cql_opal_z2.json"))) == out
+    # one shared set of primitives (--primitives DIR) for both seeds, evaluated with prior_q from the start
+    shared = os.path.join(tmp_path, "runs", "cql_opal_z2", "pretrain", "primitives", "seed_0")
+    assert cli(["offline", "--method", "cql_opal", "--seeds", "0,1", "--tag", "shared", "--primitives", shared,
+                "--c", "4", "--latent-dim", "2",
+                "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common, "--num-updates", "10",
+                "--eval-policy", "prior_q", "--eval-candidates", "3", "--results-dir", res2]) == 0
+    sh = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "shared.json")))
+    assert sh["eval_policy"] == "prior_q" and sh["curves"]["step"] == [10] and len(sh["final_success"]) == 2
 
 
 @pytest.mark.slow
