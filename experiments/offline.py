@@ -476,6 +476,18 @@ def _stack(trees):
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
 
+def _per_seed(trees: list, n: int):
+    """One set's (or each of n sets') parameter trees stacked to n copies, one per seed: a shared
+    set of primitives is repeated, per-seed sets are stacked as they are."""
+    stacked = _stack(trees)
+    return stacked if len(trees) == n else jax.tree.map(lambda x: jnp.repeat(x, n, 0), stacked)
+
+
+def _per_value(tree, values: int):
+    """Per-seed stacked trees tiled over a --sweep's values (value-major runs)."""
+    return jax.tree.map(lambda x: jnp.tile(x, (values,) + (1,) * (x.ndim - 1)), tree)
+
+
 @functools.lru_cache(maxsize=8)
 def _finetune_step(pcfg, batch_size: int):
     """The fine-tuning step (latent BC of the decoder on D_lo), memoised on (primitive config,
@@ -501,10 +513,9 @@ def finetune_decoders(prims: list, lo: StackedLowLevel, cfg: OfflineConfig, run_
     from opal_jax.train.loop import TrainConfig, train
 
     pcfg = prims[0].config
-    decoders = _stack([p.params["decoder"] for p in prims])
     n, S = len(seeds), len(prims)
-    if S != n:  # one shared set of primitives: every seed starts from (and may tune) a copy
-        decoders = jax.tree.map(lambda x: jnp.repeat(x, n, 0), decoders)
+    # one shared set of primitives: every seed starts from (and may tune) a copy
+    decoders = _per_seed([p.params["decoder"] for p in prims], n)
     if not cfg.finetune_updates:
         return decoders
     step_fn = _finetune_step(pcfg, int(cfg.finetune_batch))
@@ -645,10 +656,10 @@ def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None, sample: bool = False):
+def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None, keyed: bool = False):
     """`make_evaluator`, memoised on (env, episodes, act, primitive config): `act` comes from
     `_learner_fns` (or `prior_q_act`), so the same setting gets the same jitted evaluator back.
-    `sample`: `act` gets a key (it samples), else None (the mode)."""
+    `keyed`: `act` gets a key (it samples), else None (the mode)."""
     from opal_jax.envs import eval as ev
     from opal_jax.envs.registry import make_env
 
@@ -660,10 +671,10 @@ def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str |
 
         # the primitive policy acts with its mode: the stochasticity of the task policy is in z
         decode = lambda p, o, z, k: opal.primitive_action({"decoder": p}, prim_config, o, z, None)
-        policy = hierarchical_policy(lambda p, o, k: act(p, o, k if sample else None), decode, prim_config.c)
+        policy = hierarchical_policy(lambda p, o, k: act(p, o, k if keyed else None), decode, prim_config.c)
         run = ev.make_evaluator(env, policy, E, init_carry=policy.init(prim_config.latent_dim), num_trajectories=E)
     else:
-        run = ev.make_evaluator(env, lambda p, o, k: act(p, o, k if sample else None), E, num_trajectories=E)
+        run = ev.make_evaluator(env, lambda p, o, k: act(p, o, k if keyed else None), E, num_trajectories=E)
     return jax.jit(jax.vmap(run, in_axes=(0, None))), env
 
 
@@ -803,8 +814,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
               f"{int(np.sum(np.asarray(hi.dones)))} end at a terminal ({timings['relabel_s']:.0f} s)")
         t0 = time.time()
         # one fine-tuned primitive policy per seed; a sweep's values share their seed's
-        decoders = jax.tree.map(lambda x: jnp.tile(x, (V,) + (1,) * (x.ndim - 1)),
-                                finetune_decoders(prims, lo, cfg, run_dir, seeds))
+        decoders = _per_value(finetune_decoders(prims, lo, cfg, run_dir, seeds), V)
         timings["finetune_s"] = time.time() - t0
         del lo
         init_one, update_fn, actor_of, act, lcfg, hp = build_learner(
@@ -815,10 +825,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
         from opal_jax.envs.hierarchical import HierarchicalParams
 
         if cfg.eval_policy == "prior_q":  # the critic picks among prior samples; the actor is not used
-            priors = _stack([p.params["prior"] for p in prims])
-            if len(prims) != len(seeds):  # one shared set: a copy per seed, as the decoders
-                priors = jax.tree.map(lambda x: jnp.repeat(x, len(seeds), 0), priors)
-            priors = jax.tree.map(lambda x: jnp.tile(x, (V,) + (1,) * (x.ndim - 1)), priors)
+            priors = _per_value(_per_seed([p.params["prior"] for p in prims], len(seeds)), V)
             act = prior_q_act(lcfg, prims[0].config, int(cfg.eval_candidates))
             eval_params = lambda state: HierarchicalParams(
                 task=(state.learner.critic_params, state.learner.hparams.action_scale, priors), primitive=decoders)

@@ -71,11 +71,13 @@ class OPALConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ConfigError(f"OPALConfig.{name} must be a positive int, got {v!r}")
-        for name in ("decoder_hidden", "decoder_layers"):
-            v = getattr(self, name)
-            if not (v is None and name == "decoder_hidden") and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ConfigError(f"OPALConfig.{name} must be a positive int{' or None' if name == 'decoder_hidden' else ''}, "
-                                  f"got {v!r}")
+        def not_positive_int(v):
+            return isinstance(v, bool) or not isinstance(v, int) or v < 1
+
+        if self.decoder_hidden is not None and not_positive_int(self.decoder_hidden):
+            raise ConfigError(f"OPALConfig.decoder_hidden must be a positive int or None, got {self.decoder_hidden!r}")
+        if not_positive_int(self.decoder_layers):
+            raise ConfigError(f"OPALConfig.decoder_layers must be a positive int, got {self.decoder_layers!r}")
         if (isinstance(self.decoder_obs_from, bool) or not isinstance(self.decoder_obs_from, int)
                 or not 0 <= self.decoder_obs_from < self.obs_dim):  # after obs_dim's own check
             raise ConfigError(f"OPALConfig.decoder_obs_from must be an int in [0, obs_dim={self.obs_dim}), "
