@@ -135,6 +135,10 @@ class OfflineConfig:
     """back up the max over sampled next actions instead of one sample."""
     bc_steps: int | None = None
     """CQL policy warm-up updates by behaviour cloning."""
+    actor_bc_weight: float | None = None
+    """CQL: weight of a BC term in the actor's loss throughout training, ||mode pi(s) - a_data||^2
+    scaled by the batch's mean |Q| (TD3+BC's normalisation; 0.4 is its alpha = 2.5); 0 = plain CQL.
+    For CQL+OPAL it keeps the task policy's z near the encoder's latents of the data."""
     expectile: float | None = None
     """IQL expectile tau of the value loss."""
     beta: float | None = None
@@ -231,6 +235,8 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
         if getattr(out, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
     parse_sweep(out)  # a bad --sweep fails here, before any work
+    if out.actor_bc_weight is not None and not out.actor_bc_weight >= 0.0:  # NaN fails too
+        raise ConfigError(f"--actor-bc-weight must be >= 0, got {out.actor_bc_weight}")
     if out.discount is None or not 0.0 < out.discount < 1.0:  # 1 has no bounded return (critic check, tail)
         raise ConfigError(f"--discount must be in (0, 1), got {out.discount}")
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
@@ -546,7 +552,8 @@ def build_learner(cfg: OfflineConfig, obs_dim: int, action_dim: int, *, latent: 
                              bc_steps=int(cfg.bc_steps or 0))
         hp = cql.CQLHparams(actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
                             discount=cfg.discount ** (cfg.c if latent else 1), cql_weight=cfg.cql_weight,
-                            target_gap=cfg.target_gap, reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift)
+                            target_gap=cfg.target_gap, reward_scale=cfg.reward_scale, reward_shift=cfg.reward_shift,
+                            actor_bc_weight=cfg.actor_bc_weight)
         kind = "cql"
     elif cfg.method == "iql":
         lcfg = iql.IQLConfig(obs_dim=obs_dim, action_dim=action_dim, actor_hidden=tuple(cfg.actor_hidden),

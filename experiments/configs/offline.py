@@ -39,10 +39,11 @@ _COMMON = {
 # with 10 r - 5 (79.7 against 20.7 % at half the updates), while flat CQL did not care (37.0 against
 # 36.3 %); `bash experiments/cpu/reward_shaping.sh`, docs/RESULTS.md "Reward shaping".
 _CQL_OPAL = dict(actor_lr=3e-5, critic_lr=3e-4, cql_weight=5.0, target_gap=5.0, lagrange=True,
-                 max_target_backup=True, bc_steps=0, reward_scale=1.0, reward_shift=-1.0,
+                 max_target_backup=True, bc_steps=0, actor_bc_weight=0.0, reward_scale=1.0, reward_shift=-1.0,
                  z_bound="tanh", z_mode="mean")
 _CQL = dict(actor_lr=1e-4, critic_lr=3e-4, cql_weight=5.0, target_gap=0.8, lagrange=True,
-            max_target_backup=True, bc_steps=10_000, reward_scale=10.0, reward_shift=-5.0)
+            max_target_backup=True, bc_steps=10_000, actor_bc_weight=0.0, reward_scale=10.0,
+            reward_shift=-5.0)
 _IQL = dict(actor_lr=3e-4, critic_lr=3e-4, expectile=0.9, beta=10.0, reward_scale=1.0, reward_shift=-1.0,
             actor_hidden=(256, 256), critic_hidden=(256, 256))
 _BC = dict(actor_lr=3e-4, actor_hidden=(256, 256))

@@ -12,7 +12,9 @@ One learner serves both uses in the paper:
 
 Pieces (names as in the CQL paper / its public JAX code):
   actor    SAC tanh-Gaussian policy; loss  temp * log pi(a|s) - min_i Q_i(s, a),  a ~ pi
-           (or temp * log pi - log pi(a_data|s) during `bc_steps` warm-up steps)
+           (or temp * log pi - log pi(a_data|s) during `bc_steps` warm-up steps), plus
+           `actor_bc_weight` * mean|Q| * ||mode pi(s) - a_data||^2 (TD3+BC's normalised BC term;
+           0 = off), which keeps the policy near the data's actions at the data's states
   temp     entropy temperature, learned towards `target_entropy` (default -dim a)
   critic   twin Q, polyak target nets, TD target r + (1 - d) * discount * min_i Q'_i(s', a'),
            a' ~ pi(s') (optionally the max over `num_cql_actions` samples: max-target backup)
@@ -115,6 +117,10 @@ class CQLHparams:
     """Per-step reward shaping r' = scale * r + shift (antmaze practice: 10, -5 or 1, -1)."""
     action_scale: float = 1.0
     """Bound of the action box (1 for raw actions, z_scale for latents); must be > 0."""
+    actor_bc_weight: float = 0.0
+    """Weight of the actor's BC term, ||mode pi(s) - a_data||^2 (summed over action dims) times
+    the batch's mean |Q(s, a_pi)| (no gradient), as TD3+BC normalises it (its alpha = 2.5 is a
+    weight of 0.4). 0 (the default) = plain CQL."""
 
 
 @struct.dataclass
@@ -204,9 +210,11 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
         a_pi, logp = dist.sample_and_log_prob(k_pi)
         q_pi = _q_min(critic, state.critic_params, obs, a_pi)
         objective = jnp.where(state.step < cfg.bc_steps, dist.log_prob(act), q_pi)
-        return jnp.mean(temp * logp - objective), logp
+        q_norm = jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
+        bc_sq = jnp.sum(jnp.square(dist.mode() - act), axis=-1)
+        return jnp.mean(temp * logp - objective + hp.actor_bc_weight * q_norm * bc_sq), (logp, jnp.mean(bc_sq))
 
-    (actor_loss, logp_pi), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
+    (actor_loss, (logp_pi, actor_bc_sq)), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
 
     def temp_loss_fn(log_temp):
         return -log_temp * jnp.mean(jax.lax.stop_gradient(logp_pi) + target_entropy)
@@ -304,7 +312,7 @@ def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) 
         temperature_opt=temp_opt, alpha_prime_opt=ap_opt, step=state.step + 1)
     metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "temperature": temp,
                "alpha_prime": alpha_prime, "entropy": -jnp.mean(logp_pi), "target_q": jnp.mean(y),
-               "temp_loss": temp_loss, "alpha_prime_loss": ap_loss, **aux}
+               "temp_loss": temp_loss, "alpha_prime_loss": ap_loss, "actor_bc_sq": actor_bc_sq, **aux}
     return new_state, metrics
 
 

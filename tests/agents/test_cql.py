@@ -37,14 +37,14 @@ HP = cql.CQLHparams(actor_lr=1e-3, critic_lr=1e-3, cql_weight=1.0, init_temperat
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
-def _train(key, data, cfg, steps):
+def _train(key, data, cfg, steps, hp=HP):
     step_fn = cql.make_step_fn(cfg)
 
     def body(state, i):
         state, m = step_fn(state, data, jax.random.fold_in(key, i))
         return state, m["cql_gap"]
 
-    state = cql.init(jax.random.fold_in(key, 10**6), cfg, HP)
+    state = cql.init(jax.random.fold_in(key, 10**6), cfg, hp)
     state, _ = jax.lax.scan(body, state, jnp.arange(steps))
     return state
 
@@ -69,6 +69,26 @@ def test_conservative_on_unseen_actions(bandit_state):
 def test_policy_picks_best_in_data_action(bandit_state):
     act = cql.policy_fn(CFG)(bandit_state, jnp.zeros((1, 1)), jax.random.PRNGKey(0))
     assert abs(float(act[0, 0]) - GOOD) < 0.1
+
+
+def test_actor_bc_term_pulls_the_mode_to_the_data_mean():
+    # With a heavy BC term the actor minimises E ||mode - a_data||^2 over the two modes, whose
+    # minimiser is their mean (~0), not the best action GOOD that plain CQL picks (test above).
+    hp = dataclasses.replace(HP, actor_bc_weight=50.0)
+    state = _train(jax.random.PRNGKey(0), bandit_data(), CFG, 2000, hp)
+    act = cql.policy_fn(CFG)(state, jnp.zeros((1, 1)), jax.random.PRNGKey(0))
+    assert abs(float(act[0, 0])) < 0.15, float(act[0, 0])
+
+
+def test_actor_bc_metric_is_the_squared_distance_of_the_mode():
+    # actor_bc_sq is logged at every weight (0 too): the batch mean of ||mode pi(s) - a_data||^2
+    state = cql.init(jax.random.PRNGKey(0), CFG, HP)
+    batch = jax.tree.map(lambda x: x[:16], bandit_data())
+    _, metrics = jax.jit(cql.update, static_argnums=3)(state, batch, jax.random.PRNGKey(1), CFG)
+    actor, _ = cql.networks(CFG)
+    mode = cql.policy(actor, state.actor_params, batch.observations, HP.action_scale).mode()
+    want = float(jnp.mean(jnp.sum((mode - batch.actions) ** 2, axis=-1)))
+    assert float(metrics["actor_bc_sq"]) == pytest.approx(want, rel=1e-5)
 
 
 @pytest.mark.parametrize("gap_threshold,direction", [(-1e3, +1), (1e3, -1)])

@@ -32,7 +32,9 @@ def test_presets_fill_unset_flags_and_user_flags_win():
                                   ["--num-updates", "0"], ["--time-limit", "-5"], ["--eval-reserve", "-1"],
                                   ["--eval-policy", "mean"], ["--discount", "1.0"], ["--discount", "0"],
                                   ["--method", "cql", "--eval-policy", "prior_q"],
-                                  ["--method", "cql_opal", "--eval-policy", "prior_q", "--eval-candidates", "0"]])
+                                  ["--method", "cql_opal", "--eval-policy", "prior_q", "--eval-candidates", "0"],
+                                  ["--method", "cql_opal", "--actor-bc-weight", "-0.1"],
+                                  ["--method", "cql", "--actor-bc-weight", "nan"]])
 def test_bad_flags_raise_config_error(argv):
     with pytest.raises(ConfigError):
         offline.resolve(offline.parse_args(argv))
@@ -56,6 +58,19 @@ def test_a_sweep_names_one_run_dir_and_one_results_file_per_value():
     assert offline.parse_sweep(iql) == ("expectile", (0.7, 0.9))
     assert "cql_weight" in offline.sweepable("cql_opal") and "reward_shift" not in offline.sweepable("cql")
     assert offline.result_tags(offline.resolve(offline.parse_args(["--method", "bc"]))) == ["bc"]
+    assert "actor_bc_weight" in offline.sweepable("cql_opal")
+
+
+def test_actor_bc_weight_defaults_off_and_the_flag_reaches_the_learner():
+    import jax
+
+    base = ["--method", "cql_opal", "--actor-hidden", "8", "--critic-hidden", "8", "--batch-size", "16"]
+    for argv, want in ((base, 0.0), (base + ["--actor-bc-weight", "0.4"], 0.4)):
+        cfg = offline.resolve(offline.parse_args(argv))
+        assert cfg.actor_bc_weight == want
+        init = offline.build_learner(cfg, 3, 2, latent=True, z_scales=[1.0])[0]
+        assert float(init(jax.random.PRNGKey(0), 0).hparams.actor_bc_weight) == pytest.approx(want)
+    assert offline.resolve(offline.parse_args(["--method", "cql"])).actor_bc_weight == 0.0
 
 
 def test_integrator_comes_from_the_dataset_and_a_mismatch_is_refused(tmp_path):
