@@ -198,6 +198,8 @@ def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_
     horizon = int(horizon or getattr(env, "horizon", 0))
     if horizon < 1:
         raise ConfigError("oracle episodes: horizon unknown (the env has no .horizon)")
+    if planner is None and getattr(env, "maze", None) is None:
+        raise ConfigError("oracle episodes need a maze to plan in (the env has no .maze): pass planner=")
     planner = planner or Planner.build(env.maze)
     encode_fn = encode_fn or (lambda p, o, a: P.encode(p, o, a))
     decode_fn = decode_fn or (lambda p, o, z: P.decode(p, o, z))

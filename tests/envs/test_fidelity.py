@@ -149,6 +149,10 @@ def test_oracle_episodes_known_answers():
     assert "oracle_flipped" not in out
     with pytest.raises(ConfigError):
         fidelity.oracle_episodes(prim, env, PointPD(), None, 0)
+    mazeless = make_env("pointmaze-umaze")
+    mazeless.maze = None  # an env with nothing to plan in
+    with pytest.raises(ConfigError, match="maze"):
+        fidelity.oracle_episodes(prim, mazeless, PointPD(), None, 2, horizon=10)
 
 
 def test_replay_episodes_known_answers(setup):
