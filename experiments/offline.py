@@ -283,11 +283,18 @@ _UNSWEPT = ("discount", "reward_scale", "reward_shift", "action_scale")
 def sweepable(method: str) -> tuple[str, ...]:
     """The learner hyperparameters of `method` that --sweep may vary (its Hparams' fields but
     `_UNSWEPT`): each is a pytree leaf of the learner state, so the runs of one vmapped jit can
-    hold different values."""
+    hold different values. CQL+OPAL also sweeps `z_scale`, the task policy's bound of z (the leaf
+    `action_scale`; the value replaces every seed's bound)."""
     from opal_jax.agents import bc, cql, iql
 
     cls = {"iql": iql.IQLHparams, "bc": bc.BCHparams}.get(method, cql.CQLHparams)
-    return tuple(f.name for f in dataclasses.fields(cls) if f.name not in _UNSWEPT)
+    names = tuple(f.name for f in dataclasses.fields(cls) if f.name not in _UNSWEPT)
+    return names + ("z_scale",) if is_hierarchical(method) else names
+
+
+def _swept_leaf(name: str) -> str:
+    """The learner-state leaf a swept name sets: z_scale is the latent policy's action_scale."""
+    return "action_scale" if name == "z_scale" else name
 
 
 def parse_sweep(cfg: OfflineConfig) -> tuple[str, tuple[float, ...]] | None:
@@ -583,10 +590,11 @@ def _learner_fns(kind: str, lcfg, hp, z_scales: tuple[float, ...]):
     from opal_jax.agents import bc, cql, iql
 
     # init(key, i, swept=None): data row i (CQL+OPAL's bound of z), `swept` = {name: value} of --sweep
+    # (a swept z_scale, as action_scale, replaces the data row's bound)
     if kind == "cql":
         actor, _ = cql.networks(lcfg)
         scales = jnp.asarray(z_scales, jnp.float32)
-        return (lambda key, i, swept=None: cql.init(key, lcfg, hp.replace(action_scale=scales[i], **(swept or {}))),
+        return (lambda key, i, swept=None: cql.init(key, lcfg, hp.replace(**{"action_scale": scales[i], **(swept or {})})),
                 lambda s, b, k: cql.update(s, b, k, lcfg),
                 lambda s: (s.actor_params, s.hparams.action_scale),
                 lambda p, o, k=None: _mode_or_sample(cql.policy(actor, p[0], o, p[1]), k))
@@ -798,7 +806,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     # --sweep: runs = values x seeds, value-major (run g * len(seeds) + j is value g with seed j)
     V = len(sweep[1]) if sweep else 1
     n = V * len(seeds)
-    swept_rows = {sweep[0]: jnp.repeat(jnp.asarray(sweep[1], jnp.float32), len(seeds))} if sweep else {}
+    swept_rows = {_swept_leaf(sweep[0]): jnp.repeat(jnp.asarray(sweep[1], jnp.float32), len(seeds))} if sweep else {}
     t_start = time.time()
     timings = {}
 
@@ -959,7 +967,9 @@ def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple |
         hparams["action_scale"] = extra["z_scale"]  # per seed
     if swept is not None:
         name, value, tags = swept
-        hparams[name] = float(value)  # the flag of that name does not apply
+        hparams[_swept_leaf(name)] = float(value)  # the flag of that name does not apply
+        if name == "z_scale":
+            extra["z_scale"] = [float(value)] * len(runs)
         extra["sweep"] = {"name": name, "value": float(value), "files": tags, "run_dir_tag": result_tag(cfg)}
     res = c["res"]
     payload = {

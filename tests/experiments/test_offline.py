@@ -195,6 +195,21 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
                 "--eval-policy", "prior_q", "--eval-candidates", "3", "--results-dir", res2]) == 0
     sh = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "shared.json")))
     assert sh["eval_policy"] == "prior_q" and sh["curves"]["step"] == [10] and len(sh["final_success"]) == 2
+    # the task policy's bound of z swept: each value's runs train in their own box, and the 2-box
+    # file equals a plain run with --z-scale 2
+    zs = ["offline", "--method", "cql_opal", "--seeds", "0", "--primitives", shared, "--c", "4", "--latent-dim", "2",
+          "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common, "--num-updates", "10"]
+    assert cli([*zs, "--tag", "zs", "--sweep", "z_scale=0.5,2"]) == 0
+    assert cli([*zs, "--tag", "z2", "--z-scale", "2"]) == 0
+    got = {v: json.load(open(os.path.join(res, "pointmaze-umaze-diverse", f"{t}.json")))
+           for v, t in ((0.5, "zs_z_scale0.5"), (2.0, "zs_z_scale2"), ("solo", "z2"))}
+    for v in (0.5, 2.0):
+        assert got[v]["z_scale"] == [v] and got[v]["learner_hparams"]["action_scale"] == v
+    assert got["solo"]["z_scale"] == [2.0]
+    np.testing.assert_allclose(got[2.0]["critic_check"]["q"], got["solo"]["critic_check"]["q"], rtol=1e-4)
+    assert not np.allclose(got[0.5]["critic_check"]["q"], got[2.0]["critic_check"]["q"])
+    with pytest.raises(ConfigError, match="--sweep"):
+        offline.resolve(offline.parse_args(["--method", "cql", "--sweep", "z_scale=1,2"]))  # raw actions stay in [-1, 1]
 
 
 @pytest.mark.slow
