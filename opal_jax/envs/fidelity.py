@@ -183,18 +183,23 @@ def prior_episodes(prim: P.Primitives, env, num_episodes: int, seed: int = 0,
 
 
 def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_episodes: int, seed: int = 0,
-                    horizon: int | None = None, *, planner=None, encode_fn=None, decode_fn=None) -> dict[str, float]:
+                    horizon: int | None = None, *, z_noise: float = 0.0, planner=None, encode_fn=None,
+                    decode_fn=None) -> dict[str, float]:
     """Whole episodes of `env` (its reset, goal, horizon) with z from the oracle of the module
     docstring, and the same episodes driven by `controller` alone. -> {'oracle_episodes',
     'oracle_success', 'controller_success'} and, for envs with `upside_down` (the ant),
     {'oracle_flipped', 'controller_flipped'}: fractions of the episodes (flipped: ended on the
     back). `planner`: the env maze's (default). `encode_fn(prim, obs_seq, act_seq) -> z` and
     `decode_fn(prim, obs, z) -> action` default to the encoder's posterior mean and the primitive
-    policy's mode (tests swap in ones with known answers)."""
+    policy's mode (tests swap in ones with known answers). `z_noise` > 0 adds Gaussian noise of
+    that standard deviation to every oracle z (each dimension, fresh each window): how precisely a
+    task policy must pick z ('oracle_z_noise' in the result)."""
     from opal_jax.envs.planner import Planner
 
     if num_episodes < 1:
         raise ConfigError(f"oracle episodes: num_episodes={num_episodes} must be >= 1")
+    if not z_noise >= 0.0:
+        raise ConfigError(f"oracle episodes: z_noise={z_noise} must be >= 0")
     horizon = int(horizon or getattr(env, "horizon", 0))
     if horizon < 1:
         raise ConfigError("oracle episodes: horizon unknown (the env has no .horizon)")
@@ -223,6 +228,7 @@ def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_
 
                 _, (obs_seq, act_seq) = jax.lax.scan(ahead, s, keys)
                 z = encode_fn(prim, obs_seq, act_seq)
+                z = z + z_noise * jax.random.normal(jax.random.fold_in(k, 1), jnp.shape(z))
 
             def act(inner, kk):
                 s, done, succeeded, t = inner
@@ -243,7 +249,7 @@ def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_
         return succeeded, flipped
 
     keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
-    out: dict[str, float] = {"oracle_episodes": int(num_episodes)}
+    out: dict[str, float] = {"oracle_episodes": int(num_episodes), "oracle_z_noise": float(z_noise)}
     for name, oracle in (("oracle", True), ("controller", False)):
         run = jax.jit(jax.vmap(functools.partial(episode, oracle=oracle), in_axes=(None, 0)))
         succeeded, flipped = jax.device_get(run(prim, keys))  # prim an argument, not folded constants
@@ -343,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--oracle-episodes", type=int, default=0,
                         help="also play this many whole evaluation episodes with z encoded from the data's "
                              "controller planned c steps ahead, and the controller alone on the same episodes (0: none)")
+    parser.add_argument("--oracle-noise", type=float, default=0.0,
+                        help="standard deviation of Gaussian noise added to each oracle z (default: %(default)s)")
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.num_windows < 1:
@@ -369,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         summary.update(prior_episodes(prim, make_env(args.env, integrator=integrator), args.prior_episodes))
     if args.oracle_episodes:
         summary.update(oracle_episodes(prim, make_env(args.env, integrator=integrator), *make_controller(args.env),
-                                       args.oracle_episodes))
+                                       args.oracle_episodes, z_noise=args.oracle_noise))
     summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env,
                    integrator=integrator_label(args.env, integrator))
     text = json.dumps(summary, indent=1)
