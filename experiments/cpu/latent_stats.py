@@ -23,14 +23,15 @@ def latent_stats(prim: Primitives, dataset, num_windows: int = 20_000, seed: int
     rng = np.random.default_rng(seed)
     starts = np.sort(rng.choice(starts, min(num_windows, starts.size), replace=False))
     w = all_windows(dataset, prim.c, starts=starts)
-    enc, pri = jax.jit(prim.encode), jax.jit(prim.prior)
+    # the primitives an argument, not constants folded into the program (slow to compile)
+    enc, pri = jax.jit(lambda p, o, a: p.encode(o, a)), jax.jit(lambda p, s: p.prior(s))
     mu, sd = [], []
     for i in range(0, starts.size, chunk):
-        m, ls = enc(w.observations[i:i + chunk], w.actions[i:i + chunk])
+        m, ls = enc(prim, w.observations[i:i + chunk], w.actions[i:i + chunk])
         mu.append(np.asarray(m))
         sd.append(np.exp(np.asarray(ls)))
     mu, sd = np.concatenate(mu), np.concatenate(sd)
-    pm, pls = pri(w.observations[:, 0])
+    pm, pls = pri(prim, w.observations[:, 0])
     pm, ps = np.asarray(pm), np.exp(np.asarray(pls))
     r = lambda x: [round(float(v), 3) for v in np.atleast_1d(x)]  # noqa: E731
     return {
