@@ -494,6 +494,9 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """BC+OPAL: every latent the task policy picks is pulled onto the prior's trust region
     |(z - mu_rho(s)) / sigma_rho(s)| <= radius (`primitives.project_to_prior`; 0 = off). For
     dim z = 8, 4 is the prior's own 95 % radius."""
+    z_clip: float = 0.0
+    """BC+OPAL: every latent the task policy picks is clipped to the box [-z_clip, z_clip] per
+    dimension (after --prior-radius; 0 = off), as CQL+OPAL's task policy is bounded by --z-scale."""
     eval_sampled: bool = False
     """Also evaluate the stochastic policy (z, or for the BC baselines the action, sampled from
     the fitted Gaussian) on the same episodes: `final_success_sampled` next to `final_success`
@@ -524,9 +527,19 @@ class ImitationConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
-        for name in ("obs_noise", "demo_extend", "task_pretrain_steps", "task_pretrain_windows", "prior_radius"):
+        for name in ("obs_noise", "demo_extend", "task_pretrain_steps", "task_pretrain_windows", "prior_radius",
+                     "z_clip"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+
+
+def constrain_z(prim, obs, z, prior_radius: float = 0.0, z_clip: float = 0.0):
+    """BC+OPAL's latent after --prior-radius (onto the prior's trust region at obs) and then
+    --z-clip (into [-z_clip, z_clip] per dimension); 0 turns either off."""
+    from opal_jax import primitives as P
+
+    z = P.project_to_prior(prim, obs, z, prior_radius) if prior_radius > 0 else z
+    return jnp.clip(z, -z_clip, z_clip) if z_clip > 0 else z
 
 
 @functools.lru_cache(maxsize=8)
@@ -691,7 +704,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             def task_fn(p, obs, k):
                 dist = net.apply(p, obs)
                 zz = dist.sample(k) if sampled else dist.mode()
-                return P.project_to_prior(prim, obs, zz, cfg.prior_radius) if cfg.prior_radius > 0 else zz
+                return constrain_z(prim, obs, zz, cfg.prior_radius, cfg.z_clip)
 
             return hierarchical_policy(task_fn, decode_fn, c)
 

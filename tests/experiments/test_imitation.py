@@ -99,9 +99,22 @@ def test_bad_config():
         imitation.parse_seeds("0,a")
     with pytest.raises(ConfigError, match="tag-suffix"):
         imitation.ImitationConfig(tag_suffix="a/b")
-    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius"):
+    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius", "z_clip"):
         with pytest.raises(ConfigError, match=flag.replace("_", "-")):
             imitation.ImitationConfig(**{flag: -1})
+
+
+def test_constrain_z_clips_after_the_prior_projection():
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.primitives import Primitives, project_to_prior
+
+    cfg = OPALConfig(obs_dim=3, act_dim=2, c=4, latent_dim=2, hidden=8, gru_layers=1)
+    prim = Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
+    obs, z = jnp.asarray([0.1, -0.2, 0.3]), jnp.asarray([5.0, -0.5])
+    np.testing.assert_allclose(imitation.constrain_z(prim, obs, z), z)  # both off
+    np.testing.assert_allclose(imitation.constrain_z(prim, obs, z, z_clip=2.0), [2.0, -0.5])
+    proj = project_to_prior(prim, obs, z, 1.0)
+    np.testing.assert_allclose(imitation.constrain_z(prim, obs, z, 1.0, 0.1), jnp.clip(proj, -0.1, 0.1))
 
 
 def test_tag_suffix_names_the_results():
@@ -180,7 +193,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32",
-            "--obs-noise", "0.1", "--demo-extend", "3", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--obs-noise", "0.1", "--demo-extend", "3", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--z-clip", "3.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress", "--run-dir", str(tmp_path / "runs")]
     assert imitation.main(argv) == 0
     for m in ("bc_opal", "bc_pretrained"):  # each finished method's record in the run dir
