@@ -16,6 +16,7 @@ import numpy as np
 from opal_jax.data.loaders import load_dataset
 from opal_jax.data.windows import all_windows, window_starts
 from opal_jax.primitives import Primitives
+from opal_jax.train.logging import write_text
 
 
 def latent_stats(prim: Primitives, dataset, num_windows: int = 20_000, seed: int = 0, chunk: int = 2_000) -> dict:
@@ -55,8 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(out, indent=1)
     print(text)
     if a.out:
-        with open(a.out, "w") as f:
-            f.write(text + "\n")
+        write_text(a.out, text + "\n")
     return 0
 
 
