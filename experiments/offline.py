@@ -234,15 +234,29 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
     for k in ("time_limit", "eval_reserve"):
         if getattr(out, k) < 0:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
-    parse_sweep(out)  # a bad --sweep fails here, before any work
-    if out.actor_bc_weight is not None and not out.actor_bc_weight >= 0.0:  # NaN fails too
-        raise ConfigError(f"--actor-bc-weight must be >= 0, got {out.actor_bc_weight}")
+    sweep = parse_sweep(out)  # a bad --sweep fails here, before any work
+    # the same bounds for a flag's value and for every value a sweep gives it
+    for name, v in ((n, getattr(out, n)) for n in _BOUNDED):
+        if v is not None:
+            _check_bound(name, v, f"--{name.replace('_', '-')}")
+    for v in sweep[1] if sweep and sweep[0] in _BOUNDED else ():
+        _check_bound(sweep[0], v, f"--sweep {out.sweep!r}")
     if out.discount is None or not 0.0 < out.discount < 1.0:  # 1 has no bounded return (critic check, tail)
         raise ConfigError(f"--discount must be in (0, 1), got {out.discount}")
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
         if getattr(out, k) is None or getattr(out, k) < 1:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")
     return out
+
+
+# flags (and swept names) with a bound: name -> strict (> 0) or not (>= 0)
+_BOUNDED = {"actor_bc_weight": False, "z_scale": True}
+
+
+def _check_bound(name: str, value: float, where: str) -> None:
+    strict = _BOUNDED[name]
+    if not (value > 0.0 if strict else value >= 0.0):  # NaN fails too
+        raise ConfigError(f"{where}: {name} must be {'>' if strict else '>='} 0, got {value}")
 
 
 def is_hierarchical(method: str) -> bool:

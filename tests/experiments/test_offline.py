@@ -34,7 +34,8 @@ def test_presets_fill_unset_flags_and_user_flags_win():
                                   ["--method", "cql", "--eval-policy", "prior_q"],
                                   ["--method", "cql_opal", "--eval-policy", "prior_q", "--eval-candidates", "0"],
                                   ["--method", "cql_opal", "--actor-bc-weight", "-0.1"],
-                                  ["--method", "cql", "--actor-bc-weight", "nan"]])
+                                  ["--method", "cql", "--actor-bc-weight", "nan"],
+                                  ["--method", "cql_opal", "--z-scale", "0"]])
 def test_bad_flags_raise_config_error(argv):
     with pytest.raises(ConfigError):
         offline.resolve(offline.parse_args(argv))
@@ -45,6 +46,12 @@ def test_bad_flags_raise_config_error(argv):
 def test_bad_sweeps_raise_config_error(sweep):
     with pytest.raises(ConfigError, match="--sweep"):
         offline.resolve(offline.parse_args(["--method", "cql", "--sweep", sweep]))
+
+
+@pytest.mark.parametrize("sweep", ["z_scale=0,2", "z_scale=-1,2", "actor_bc_weight=-1,0"])
+def test_swept_values_meet_the_flags_bounds(sweep):
+    with pytest.raises(ConfigError, match="--sweep"):
+        offline.resolve(offline.parse_args(["--method", "cql_opal", "--sweep", sweep]))
 
 
 def test_a_sweep_names_one_run_dir_and_one_results_file_per_value():
