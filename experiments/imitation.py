@@ -265,9 +265,16 @@ def make_bc(in_dim: int, out_dim: int, hidden: tuple[int, ...], lr: float, batch
     data = {'x': (N, in_dim), 'y': (N, out_dim)}, with Gaussian input noise of std `x_noise`
     (per input dim; None: none). -> (net, init_fn, step_fn)."""
     net = gaussian_policy(out_dim, hidden)
-    step = bc.make_net_step_fn(net, batch_size, x_noise)
-    return net, lambda key: bc.init_net(key, net, in_dim, lr), lambda state, data, key: step(
-        state, (data["x"], data["y"]), key)
+    return net, lambda key: bc.init_net(key, net, in_dim, lr), xy_step(bc.make_net_step_fn(net, batch_size, x_noise))
+
+
+def xy_step(net_step):
+    """A `bc.make_net_step_fn` step on data = {'x', 'y'} (train/loop.train's step_fn)."""
+    return functools.partial(_xy_step, net_step)
+
+
+def _xy_step(net_step, state, data, key):
+    return net_step(state, (data["x"], data["y"]), key)
 
 
 @struct.dataclass
@@ -284,14 +291,22 @@ def bc_opal_state(prim, task: bc.BCState, decoder_lr: float) -> BCOpalState:
 
 
 def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, batch_size: int,
-                 finetune_steps: int = 0, x_noise=None):
+                 finetune_steps: int = 0, x_noise=None, from_prior: bool = False):
     """Task-policy BC on (s_k, z_k) every step and latent-conditioned BC of the decoder on the
     same windows during the first `finetune_steps` steps (0: never). A few hundred windows of
     10 demos are quickly over-fit by the decoder, hence the separate, short budget.
-    data = {'x', 'y' (z labels), 'win_obs', 'win_act'}."""
+    `from_prior`: the task policy is the primitives' prior network, starting from its weights
+    (`hidden` unused). data = {'x', 'y' (z labels), 'win_obs', 'win_act'}."""
     from opal_jax import primitives as P
 
-    net, task_init, task_step = make_bc(prim.config.obs_dim, prim.latent_dim, hidden, lr, batch_size, x_noise)
+    if from_prior:
+        from opal_jax.agents.opal import prior_net
+
+        net = prior_net(prim.config)
+        task_step = xy_step(bc.make_net_step_fn(net, batch_size, x_noise))
+        task_init = lambda key: bc.init_params({"params": prim.params["prior"]}, lr)  # noqa: E731
+    else:
+        net, task_init, task_step = make_bc(prim.config.obs_dim, prim.latent_dim, hidden, lr, batch_size, x_noise)
 
     def init_fn(key):
         return bc_opal_state(prim, task_init(key), decoder_lr)
@@ -477,6 +492,12 @@ class ImitationConfig(DataAndPrimitivesConfig):
     undirected dataset before the demos, the high-level counterpart of bc_pretrained (0 = none)."""
     task_pretrain_windows: int = 200_000
     """How many of the dataset's windows (a fixed random subset) are labelled for that (0 = all)."""
+    task_init: str = "random"
+    """BC+OPAL: where the task policy pi_psi(z|s) starts. 'random': a fresh --policy-hidden MLP
+    (the paper). 'prior': the primitives' own prior rho(z|s) (its network and weights, trained on
+    the whole undirected dataset), then fitted to the demos; on the ant it predicts the encoder's z
+    on held-out demos better than a task policy fitted from scratch
+    (experiments/cpu/task_fit.py, docs/notes/opal.md). Not with --task-pretrain-steps."""
     demo_noise: float = 0.1
     """Gaussian action noise of the expert (its demos are stochastic, as the paper's)."""
     demo_extend: int = 0
@@ -525,6 +546,10 @@ class ImitationConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"unknown methods {sorted(bad)}; choose from bc_opal, bc_pretrained, bc")
         if self.label not in ("mean", "sample"):
             raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
+        if self.task_init not in ("random", "prior"):
+            raise ConfigError(f"--task-init must be 'random' or 'prior', got {self.task_init!r}")
+        if self.task_init == "prior" and self.task_pretrain_steps > 0:
+            raise ConfigError("--task-init prior and --task-pretrain-steps both set the task policy's start: give one")
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
         for name in ("obs_noise", "demo_extend", "task_pretrain_steps", "task_pretrain_windows", "prior_radius",
@@ -680,7 +705,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         data = {"x": jnp.asarray(win.observations[:, 0]), "y": z, "win_obs": jnp.asarray(win.observations),
                 "win_act": jnp.asarray(win.actions)}
         net, init_fn, step_fn = make_bc_opal(prim, cfg.policy_hidden, cfg.lr, cfg.decoder_lr, cfg.batch_size,
-                                             cfg.finetune_steps, x_noise)
+                                             cfg.finetune_steps, x_noise, from_prior=cfg.task_init == "prior")
         state, pretrained_on = None, 0
         if cfg.task_pretrain_steps > 0:
             from opal_jax.data.relabel import label_windows

@@ -99,9 +99,32 @@ def test_bad_config():
         imitation.parse_seeds("0,a")
     with pytest.raises(ConfigError, match="tag-suffix"):
         imitation.ImitationConfig(tag_suffix="a/b")
+    with pytest.raises(ConfigError, match="task-init"):
+        imitation.ImitationConfig(task_init="zeros")
+    with pytest.raises(ConfigError, match="give one"):
+        imitation.ImitationConfig(task_init="prior", task_pretrain_steps=10)
     for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius", "z_clip"):
         with pytest.raises(ConfigError, match=flag.replace("_", "-")):
             imitation.ImitationConfig(**{flag: -1})
+
+
+def test_task_policy_from_the_prior_starts_as_the_prior_and_fits_the_labels():
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.primitives import Primitives, prior
+
+    cfg = OPALConfig(obs_dim=3, act_dim=2, c=4, latent_dim=2, hidden=16, gru_layers=1)
+    prim = Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
+    net, init_fn, step_fn = imitation.make_bc_opal(prim, (8,), 3e-3, 3e-4, 64, from_prior=True)
+    x = jax.random.normal(jax.random.key(1), (256, 3))
+    st = init_fn(jax.random.key(2))
+    # before any update: the prior itself, whatever the key
+    np.testing.assert_allclose(net.apply(st.task.params, x).mode(), prior(prim, x)[0], atol=1e-6)
+    y = prior(prim, x)[0] + jnp.asarray([1.0, -1.0])  # labels the prior misses by 1 in each dimension
+    data = {"x": x, "y": y, "win_obs": jnp.zeros((1, 4, 3)), "win_act": jnp.zeros((1, 4, 2))}
+    before = float(jnp.sqrt(jnp.mean(jnp.square(net.apply(st.task.params, x).mode() - y))))
+    st, _ = jax.jit(lambda s: jax.lax.scan(lambda c, k: step_fn(c, data, k), s, jax.random.split(jax.random.key(3), 400)))(st)
+    after = float(jnp.sqrt(jnp.mean(jnp.square(net.apply(st.task.params, x).mode() - y))))
+    assert before == pytest.approx(1.0, abs=1e-5) and after < 0.2
 
 
 def test_constrain_z_clips_after_the_prior_projection():
