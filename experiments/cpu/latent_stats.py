@@ -8,7 +8,6 @@ shows how much of that box the data's latents fill (docs/notes/offline.md, "A BC
 from __future__ import annotations
 
 import argparse
-import json
 
 import jax
 import numpy as np
@@ -16,7 +15,7 @@ import numpy as np
 from opal_jax.data.loaders import load_dataset
 from opal_jax.data.windows import all_windows, window_starts
 from opal_jax.primitives import Primitives
-from opal_jax.train.logging import write_text
+from opal_jax.train.logging import report_json
 
 
 def latent_stats(prim: Primitives, dataset, num_windows: int = 20_000, seed: int = 0, chunk: int = 2_000) -> dict:
@@ -53,10 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     out = latent_stats(Primitives.load(a.primitives), load_dataset(a.dataset), a.windows)
-    text = json.dumps(out, indent=1)
-    print(text)
-    if a.out:
-        write_text(a.out, text + "\n")
+    report_json(out, a.out)
     return 0
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 
 import jax
@@ -27,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from opal_jax.primitives import Primitives, decode_mode, encode, prior
-from opal_jax.train.logging import write_text
+from opal_jax.train.logging import report_json
 
 
 def _rmse(a, b) -> float:
@@ -119,10 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"primitives": a.primitives, "env": a.env, "demo_noise": a.demo_noise,
            **fit_report(prim, train, test, parse_seeds(a.seeds), a.steps, lr=a.lr,
                        from_prior=a.task_init == "prior")}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if a.out:
-        write_text(a.out, text + "\n")
+    report_json(out, a.out)
     return 0
 
 

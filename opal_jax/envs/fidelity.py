@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import sys
 
@@ -61,7 +60,7 @@ import numpy as np
 from opal_jax import primitives as P
 from opal_jax.data.windows import all_windows, successor_observations, window_starts
 from opal_jax.errors import ConfigError, DatasetError
-from opal_jax.train.logging import write_text
+from opal_jax.train.logging import report_json
 from opal_jax.train.pretrain import PretrainConfig
 
 
@@ -380,10 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                                        args.oracle_episodes, z_noise=args.oracle_noise))
     summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env,
                    integrator=integrator_label(args.env, integrator))
-    text = json.dumps(summary, indent=1)
-    print(text)
-    if args.out:
-        write_text(args.out, text + "\n")
+    report_json(summary, args.out)
     return 0
 
 

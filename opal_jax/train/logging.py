@@ -5,6 +5,7 @@ log of a resumed run reads like the log of a run that never stopped."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import time
 
@@ -111,3 +112,11 @@ def write_text(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         f.write(text)
+
+
+def report_json(obj, path: str | None = None) -> None:
+    """A CLI report: `obj` as indented JSON on stdout and, with `path` (its `--out FILE`), in that file."""
+    text = json.dumps(obj, indent=1)
+    print(text)
+    if path:
+        write_text(path, text + "\n")
