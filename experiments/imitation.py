@@ -290,6 +290,9 @@ def bc_opal_state(prim, task: bc.BCState, decoder_lr: float) -> BCOpalState:
     return BCOpalState(task, dec, _adam(decoder_lr).init(dec))
 
 
+TASK_INITS = ("random", "prior")  # --task-init: where BC+OPAL's task policy starts
+
+
 def make_bc_opal(prim, hidden: tuple[int, ...], lr: float, decoder_lr: float, batch_size: int,
                  finetune_steps: int = 0, x_noise=None, from_prior: bool = False):
     """Task-policy BC on (s_k, z_k) every step and latent-conditioned BC of the decoder on the
@@ -546,8 +549,8 @@ class ImitationConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"unknown methods {sorted(bad)}; choose from bc_opal, bc_pretrained, bc")
         if self.label not in ("mean", "sample"):
             raise ConfigError(f"--label must be 'mean' or 'sample', got {self.label!r}")
-        if self.task_init not in ("random", "prior"):
-            raise ConfigError(f"--task-init must be 'random' or 'prior', got {self.task_init!r}")
+        if self.task_init not in TASK_INITS:
+            raise ConfigError(f"--task-init must be one of {', '.join(TASK_INITS)}, got {self.task_init!r}")
         if self.task_init == "prior" and self.task_pretrain_steps > 0:
             raise ConfigError("--task-init prior and --task-pretrain-steps both set the task policy's start: give one")
         if self.num_demos < 1:

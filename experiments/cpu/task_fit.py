@@ -25,6 +25,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.imitation import (
+    TASK_INITS,
+    cached_env,
+    collect_demos,
+    demo_windows,
+    make_bc_opal,
+    parse_seeds,
+)
+from opal_jax.errors import ConfigError
 from opal_jax.primitives import Primitives, decode_mode, encode, prior
 from opal_jax.train.logging import report_json
 
@@ -45,10 +54,10 @@ def fit_report(prim: Primitives, train: dict, test: dict, seeds=(0, 1), steps: i
     """The task policy fitted on `train` (one per seed, vmapped) and the errors of the module
     docstring on `train` and `test` (dicts of `labelled`); task-policy figures are per seed.
     `from_prior`: the task policy starts as the prior (`imitation --task-init prior`)."""
-    from experiments.imitation import make_bc_opal
     from opal_jax.train.loop import TrainConfig
     from opal_jax.train.loop import train as run_train
 
+    # imitation's own BC+OPAL learner (decoder frozen), so the batches are the imitation run's
     net, init_fn, step_fn = make_bc_opal(prim, tuple(hidden), lr, 0.0, batch_size, from_prior=from_prior)
     res = run_train(init_fn, step_fn, {"x": jnp.asarray(train["obs"][:, 0]), "y": jnp.asarray(train["z"])},
                     TrainConfig(steps, math.gcd(steps, 1000), progress=False), list(seeds))
@@ -81,7 +90,6 @@ def fit_report(prim: Primitives, train: dict, test: dict, seeds=(0, 1), steps: i
 def demo_sets(prim: Primitives, env_name: str, num_train: int = 10, num_test: int = 20, train_seed: int = 10_000,
               test_seed: int = 20_000, noise: float = 0.1):
     """(train, test) `labelled` windows of the imitation expert's demos on `env_name`."""
-    from experiments.imitation import cached_env, collect_demos, demo_windows
     from opal_jax.data import Dataset
     from opal_jax.envs.planner import get_planner
     from opal_jax.envs.registry import make_controller, parse_name
@@ -107,11 +115,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=10_000)
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--task-init", choices=("random", "prior"), default="random",
+    p.add_argument("--task-init", choices=TASK_INITS, default="random",
                    help="the task policy's start, as imitation --task-init")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    from experiments.imitation import parse_seeds
+    for name in ("num_train", "num_test", "steps"):
+        if getattr(a, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    if not (a.demo_noise >= 0.0 and a.lr > 0.0):  # NaN fails too
+        raise ConfigError(f"--demo-noise must be >= 0 and --lr > 0, got {a.demo_noise} and {a.lr}")
 
     prim = Primitives.load(a.primitives)
     train, test = demo_sets(prim, a.env, a.num_train, a.num_test, noise=a.demo_noise)

@@ -57,3 +57,12 @@ def test_labelled_uses_the_encoder_mean():
     d = T.labelled(prim, W)
     np.testing.assert_allclose(d["z"], np.asarray(prim.encode(W.observations, W.actions)[0]), atol=1e-5)
     assert d["obs"].shape == (5, 4, 3) and d["act"].shape == (5, 4, 2) and d["z"].shape == (5, 2)
+
+
+@pytest.mark.parametrize("flags", [["--steps", "0"], ["--num-train", "0"], ["--num-test", "-1"],
+                                   ["--demo-noise", "-0.1"], ["--lr", "nan"]])
+def test_bad_cli_values_are_config_errors_before_any_work(flags):
+    from opal_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=flags[0]):
+        T.main(["no/such/primitives"] + flags)
