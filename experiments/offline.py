@@ -125,6 +125,13 @@ class OfflineConfig:
     """per-step reward shaping r' = scale * r + shift."""
     reward_shift: float | None = None
     """per-step reward shaping r' = scale * r + shift."""
+    flip_terminal: float | None = None
+    """AntMaze: end every episode of the offline-RL data at the step into the ant's first
+    upside-down state (it cannot get up), a terminal whose shaped reward is this value (after
+    --reward-scale/--reward-shift: e.g. -200 under r - 1, where never reaching the goal is worth
+    -100), so the critic sees a flip as worse than a time-out; unset: the data as recorded. Not
+    the paper's (D4RL's antmaze never ends on a flip); OPAL pretraining keeps the whole episodes
+    and the evaluation is unchanged."""
     cql_weight: float | None = None
     """CQL(H) weight on the gap logsumexp Q - Q(data) (the fixed alpha without --lagrange)."""
     target_gap: float | None = None
@@ -241,6 +248,12 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
             _check_bound(name, v, f"--{name.replace('_', '-')}")
     for v in sweep[1] if sweep and sweep[0] in _BOUNDED else ():
         _check_bound(sweep[0], v, f"--sweep {out.sweep!r}")
+    if out.flip_terminal is not None:
+        if not math.isfinite(out.flip_terminal):
+            raise ConfigError(f"--flip-terminal must be finite, got {out.flip_terminal}")
+        if out.method == "bc" or not out.reward_scale:
+            raise ConfigError(f"--flip-terminal shapes the reward of a critic: --method {out.method} with "
+                              f"--reward-scale {out.reward_scale} has none to shape")
     if out.discount is None or not 0.0 < out.discount < 1.0:  # 1 has no bounded return (critic check, tail)
         raise ConfigError(f"--discount must be in (0, 1), got {out.discount}")
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
@@ -727,13 +740,30 @@ def success_curves(eval_csv: str, eval_log: dict, n: int, key: str = "eval/succe
     return {"step": steps, "success": [[by_step[s][i] for s in steps] for i in range(n)]}
 
 
-def return_bounds(reward_scale: float, reward_shift: float, discount: float) -> tuple[float, float]:
+def return_bounds(reward_scale: float, reward_shift: float, discount: float,
+                  terminal: float | None = None) -> tuple[float, float]:
     """The discounted returns a sparse 0/1 reward shaped to `scale * r + shift` allows, per env step
     `discount`: [min(0, r'_min), max(0, r'_max)] / (1 - discount). A latent window's reward
     (`scale * sum gamma^t r_t + shift * sum gamma^t`) with gamma^c per high-level step spans the
-    same range; the 0 covers episodes that end early."""
+    same range; the 0 covers episodes that end early. `terminal`: the shaped reward of a last step
+    that ends an episode (--flip-terminal); a return that ends with it is a weighted mean of
+    r'/(1 - discount) and it, so the bounds widen to take it in."""
     lo, hi = sorted((reward_shift, reward_scale + reward_shift))
-    return min(0.0, lo) / (1.0 - discount), max(0.0, hi) / (1.0 - discount)
+    lo, hi = min(0.0, lo) / (1.0 - discount), max(0.0, hi) / (1.0 - discount)
+    if terminal is not None:
+        lo, hi = min(lo, terminal), max(hi, terminal)
+    return lo, hi
+
+
+def end_at_flips(cfg: OfflineConfig, ds):
+    """The offline-RL data under --flip-terminal: each episode ends at the step into its first
+    upside-down ant state, a terminal whose reward shapes to the flag's value; else `ds`."""
+    if cfg.flip_terminal is None:
+        return ds
+    from opal_jax.train.pretrain import cut_flips
+
+    raw = (cfg.flip_terminal - cfg.reward_shift) / cfg.reward_scale  # shaped: scale * raw + shift
+    return cut_flips(ds, 0, terminal_reward=raw)
 
 
 def critic_check(history: list[dict], n: int, bounds: tuple[float, float], tolerance: float = 0.5,
@@ -834,8 +864,9 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     extra: dict[str, Any] = {}
     if latent:
         t0 = time.time()
-        prims = get_primitives(cfg, ds, run_dir)
+        prims = get_primitives(cfg, ds, run_dir)  # pretraining sees the episodes whole
         timings["pretrain_s"] = time.time() - t0
+        ds = end_at_flips(cfg, ds)
         t0 = time.time()
         hi, lo, z_scales = relabel_all(prims, ds, cfg, jax.random.PRNGKey(cfg.data_seed + 7))
         timings["relabel_s"] = time.time() - t0
@@ -867,6 +898,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
                      primitives=cfg.primitives or os.path.join(run_dir, "pretrain"),
                      primitive_config=dataclasses.asdict(prims[0].config))
     else:
+        ds = end_at_flips(cfg, ds)
         data = to_device(flat_transitions(ds))
         init_one, update_fn, actor_of, act, lcfg, hp = build_learner(cfg, ds.obs_dim, ds.action_dim, latent=False)
         step_fn = flat_step_fn(update_fn, int(cfg.batch_size))
@@ -914,7 +946,8 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
 
         mc = behaviour_returns(ds, cfg.discount, cfg.reward_scale, cfg.reward_shift,
                                rows=high_level_starts(ds, cfg.c if latent else 1))
-        critic = critic_check(res.history, n, return_bounds(cfg.reward_scale, cfg.reward_shift, cfg.discount),
+        critic = critic_check(res.history, n, return_bounds(cfg.reward_scale, cfg.reward_shift, cfg.discount,
+                                                            cfg.flip_terminal),
                               behaviour_return=float(np.mean(mc)))
         if critic is not None:
             print(f"[offline] Q on the data's actions per {'run' if sweep else 'seed'}: "
@@ -997,7 +1030,9 @@ def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple |
         "config": dataclasses.asdict(cfg),
         "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(c["lcfg"]).items()},
         "learner_hparams": hparams,
-        "reward_shaping": f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" if cfg.method != "bc" else None,
+        "reward_shaping": (f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" + (
+            "" if cfg.flip_terminal is None else f"; the step into a flip ends the episode with r' = {cfg.flip_terminal:g}")
+        ) if cfg.method != "bc" else None,
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (c["argv"] or [])),
         "wall_clock_s": c["wall"], "timings": c["timings"], "device": device_name(),
         "data": c["data_meta"], "integrator": integrator_label(cfg.env, cfg.integrator),

@@ -314,10 +314,13 @@ class Dataset:
             next_observations=None if self.next_observations is None else self.next_observations[rows],
             source=self.source if source is None else source)
 
-    def cut_episodes(self, bad: Any, before: int = 0, source: str | None = None) -> Dataset:
+    def cut_episodes(self, bad: Any, before: int = 0, source: str | None = None,
+                     terminal_reward: float | None = None) -> Dataset:
         """A new Dataset: each episode up to its first row where `bad` (N,) is True, and `before`
         rows less (what led up to it). A cut episode's new last row is flagged a time-out;
-        episodes left with no row are dropped (DatasetError if none is left)."""
+        episodes left with no row are dropped (DatasetError if none is left).
+        `terminal_reward` instead makes that row a terminal with this reward: with `before` 0 it is
+        the step into the first bad state, so the bad state ends the episode (no bootstrap)."""
         bad = np.asarray(bad, bool)
         if bad.shape != (len(self),):
             raise DatasetError(f"cut_episodes: `bad` has shape {bad.shape}, the dataset has {len(self)} rows",
@@ -335,8 +338,16 @@ class Dataset:
             raise DatasetError("cut_episodes: every episode was cut to nothing", source=self.source, field="episodes")
         timeouts = self.timeouts.copy()
         cut = (new_end < ends) & (new_end > starts)
-        timeouts[new_end[cut] - 1] = True
-        return self._take_rows(rows, timeouts, source)
+        if terminal_reward is None:
+            timeouts[new_end[cut] - 1] = True
+            return self._take_rows(rows, timeouts, source)
+        if not np.isfinite(terminal_reward):
+            raise ConfigError(f"cut_episodes: terminal_reward={terminal_reward} must be finite")
+        last = new_end[cut] - 1
+        terminals, rewards = self.terminals.copy(), self.rewards.copy()
+        terminals[last], timeouts[last], rewards[last] = True, False, terminal_reward
+        return dataclasses.replace(self, terminals=terminals, timeouts=timeouts, rewards=rewards)._take_rows(
+            rows, timeouts, source)
 
     def split_episodes(self, val_fraction: float, seed: int = 0) -> tuple[Dataset, Dataset]:
         """Random split by whole episodes -> (train, val); both keep the original episode order.

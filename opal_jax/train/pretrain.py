@@ -176,17 +176,22 @@ def _start_params(init_from: str | None, cfg: opal.OPALConfig):
     return prim.params
 
 
-def cut_flips(ds, before: int):
+def cut_flips(ds, before: int, terminal_reward: float | None = None):
     """`ds` with every episode cut at its first upside-down ant state, `before` steps earlier
-    (Dataset.cut_episodes); prints what was cut. ConfigError unless the observations are
-    AntMaze's (qpos 15 + qvel 14, the torso quaternion at 3:7)."""
+    (Dataset.cut_episodes); prints what was cut. With `terminal_reward` the step into the flip
+    ends its episode as a terminal with that reward (else the cut is a time-out). ConfigError
+    unless the observations are AntMaze's (qpos 15 + qvel 14, the torso quaternion at 3:7)."""
     from opal_jax.envs.antmaze import OBS_SIZE, upside_down
 
+    what = "cut_flips" if terminal_reward is None else "flip_terminal"
     if ds.obs_dim != OBS_SIZE:
-        raise ConfigError(f"cut_flips needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
-    cut = ds.cut_episodes(upside_down(ds.observations), before, source=f"{ds.source} [cut at flips]")
-    print(f"cut_flips={before}: {len(cut)} of {len(ds)} training rows kept, {cut.num_episodes} of "
-          f"{ds.num_episodes} episodes", flush=True)
+        raise ConfigError(f"{what} needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
+    bad = np.asarray(upside_down(ds.observations))
+    flipped = int(np.sum(np.maximum.reduceat(bad, ds.episode_starts))) if len(ds) else 0
+    cut = ds.cut_episodes(bad, before, source=f"{ds.source} [cut at flips]", terminal_reward=terminal_reward)
+    print(f"{what}: {flipped} of {ds.num_episodes} episodes flip; {len(cut)} of {len(ds)} rows kept, "
+          f"{cut.num_episodes} episodes" + ("" if terminal_reward is None else
+                                            f", each flip a terminal with reward {terminal_reward:g}"), flush=True)
     return cut
 
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from opal_jax.data import Dataset
-from opal_jax.errors import DatasetError
+from opal_jax.errors import ConfigError, DatasetError
 from tests.data.layouts import episode_arrays
 
 
@@ -201,6 +201,16 @@ def test_cut_episodes_keeps_each_episode_up_to_before_its_first_bad_row():
     assert cut.timeouts[-1]  # the unflagged last row is closed
     np.testing.assert_array_equal(ds.cut_episodes(np.zeros(n, bool)).observations, ds.observations)
     np.testing.assert_array_equal(ds.cut_episodes(bad).episode_lengths, [4, 4])  # before=0: rows 0-3
+    # as a terminal: the step into the first bad row ends the episode, with the given reward
+    term = ds.cut_episodes(bad, terminal_reward=-7.0)
+    np.testing.assert_array_equal(term.observations[:, 0], [0, 1, 2, 3, 11, 12, 13, 14])
+    np.testing.assert_array_equal(term.rewards, [0, 1, 2, -7, 11, 12, 13, 14])
+    np.testing.assert_array_equal(term.terminals, [0, 0, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(term.timeouts, [0, 0, 0, 0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(term.episode_lengths, [4, 4])
+    assert not ds.terminals.any() and ds.rewards[3] == 3  # the source is left as it was
+    with pytest.raises(ConfigError, match="finite"):
+        ds.cut_episodes(bad, terminal_reward=float("nan"))
     with pytest.raises(DatasetError, match="cut to nothing"):
         ds.cut_episodes(np.ones(n, bool))
     with pytest.raises(DatasetError, match="shape"):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import offline, table
+from opal_jax.data.dataset import Dataset
 from opal_jax.errors import ConfigError
 
 
@@ -578,6 +579,46 @@ def test_return_bounds_of_the_shaped_sparse_reward():
     assert offline.return_bounds(10.0, -5.0, 0.99) == pytest.approx((-500.0, 500.0))
     assert offline.return_bounds(1.0, 0.0, 0.9) == pytest.approx((0.0, 10.0))  # 0 to 1 per step
     assert offline.return_bounds(-2.0, 0.0, 0.5) == pytest.approx((-4.0, 0.0))  # a negated reward
+    # a terminal step worth -200 (--flip-terminal): the returns that end with it reach down to it
+    assert offline.return_bounds(1.0, -1.0, 0.99, -200.0) == pytest.approx((-200.0, 0.0))
+    assert offline.return_bounds(10.0, -5.0, 0.99, -50.0) == pytest.approx((-500.0, 500.0))
+
+
+def _ant_dataset():
+    """Two AntMaze-shaped episodes of 20 rows; the second turns over at row 25 (a reward at row 30
+    comes after it)."""
+    rng = np.random.default_rng(0)
+    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
+    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
+    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]
+    rewards = np.zeros(40, np.float32)
+    rewards[[10, 30]] = 1.0
+    timeouts = np.zeros(40, bool)
+    timeouts[[19, 39]] = True
+    return Dataset.from_arrays(obs, np.zeros((40, 8), np.float32), rewards=rewards, timeouts=timeouts)
+
+
+def test_flip_terminal_ends_the_flipping_episode_with_the_shaped_reward_asked_for():
+    from opal_jax.data.relabel import behaviour_returns
+
+    ds = _ant_dataset()
+    cfg = offline.OfflineConfig(env="antmaze-medium-diverse", method="cql", reward_scale=10.0, reward_shift=-5.0,
+                                flip_terminal=-200.0)
+    cut = offline.end_at_flips(cfg, ds)
+    np.testing.assert_array_equal(cut.episode_lengths, [20, 5])  # rows 20-24: 24 steps into the flip
+    assert cut.terminals[24] and cut.terminals.sum() == 1
+    assert 10.0 * cut.rewards[24] - 5.0 == pytest.approx(-200.0)  # shaped, the flag's value
+    np.testing.assert_array_equal(cut.rewards[:24], ds.rewards[:24])
+    # the data's own return from the flipping episode's first row: four steps of -5, then -200
+    g = behaviour_returns(cut, 0.99, 10.0, -5.0)[20]
+    assert g == pytest.approx(-5 * (1 + 0.99 + 0.99**2 + 0.99**3) - 200 * 0.99**4)
+    assert offline.end_at_flips(dataclasses.replace(cfg, flip_terminal=None), ds) is ds
+    for bad, match in ((dict(flip_terminal=float("nan")), "finite"), (dict(method="bc"), "bc"),
+                       (dict(reward_scale=0.0), "reward-scale 0")):
+        with pytest.raises(ConfigError, match=match):
+            offline.resolve(dataclasses.replace(cfg, **bad))
+    with pytest.raises(ConfigError, match="AntMaze"):
+        offline.end_at_flips(cfg, Dataset.from_arrays(np.zeros((10, 4), np.float32), np.zeros((10, 2), np.float32)))
 
 
 def test_critic_check_flags_only_the_runs_whose_last_q_is_far_outside_the_bounds():
