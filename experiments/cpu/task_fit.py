@@ -8,8 +8,9 @@ with the encoder's mean, fits the task policy pi_psi(z|s) on the training window
 `imitation --methods bc_opal` does (3x256, Adam 3e-4, batch 256, 10k updates), and reports on the
 training and the held-out windows:
 - `z_rmse`: RMS error against the encoder's z of the task policy's mode, of the prior's mean
-  rho(z|s0) (trained on the undirected data, knows no goal) and of the training labels' mean (a
-  constant);
+  rho(z|s0) (trained on the undirected data, knows no goal), of the training labels' mean (a
+  constant) and of the nearest training window's z (`nearest_demo`: the training window whose
+  first state is nearest, each observation dimension scaled by its training std; 0 on `train`);
 - `action_rmse`: RMS error of the decoder's mode actions, on the windows' own states, against the
   demos' actions, with each of those latents and with the encoder's own z.
 If the task policy is no closer to the encoder than the prior on held-out states, the demos do not
@@ -49,6 +50,16 @@ def labelled(prim: Primitives, windows) -> dict[str, np.ndarray]:
     return {"obs": np.asarray(obs), "act": np.asarray(act), "z": np.asarray(z)}
 
 
+def nearest_labels(train_s0: np.ndarray, train_z: np.ndarray, s0: np.ndarray) -> np.ndarray:
+    """Per row of `s0` (N, obs): the z of the training row nearest to it, each observation
+    dimension divided by its std over `train_s0` (a constant dimension counts as scale 1)."""
+    scale = train_s0.std(0)
+    scale = np.where(scale > 0, scale, 1.0)
+    a, b = train_s0 / scale, s0 / scale
+    d = (b * b).sum(1)[:, None] - 2 * b @ a.T + (a * a).sum(1)[None]
+    return train_z[np.argmin(d, axis=1)]
+
+
 def fit_report(prim: Primitives, train: dict, test: dict, seeds=(0, 1), steps: int = 10_000,
                hidden=(256, 256, 256), lr: float = 3e-4, batch_size: int = 256, from_prior: bool = False) -> dict:
     """The task policy fitted on `train` (one per seed, vmapped) and the errors of the module
@@ -73,16 +84,18 @@ def fit_report(prim: Primitives, train: dict, test: dict, seeds=(0, 1), steps: i
         z_task = np.asarray(task(params, s0))  # (seeds, N, dim z)
         z_prior = np.asarray(pri(prim, s0))
         z_const = np.broadcast_to(mean_label, d["z"].shape)
+        z_near = nearest_labels(train["obs"][:, 0], train["z"], d["obs"][:, 0])
         act = functools.partial(lambda o, z: dec(prim, o, jnp.asarray(z, jnp.float32)), jnp.asarray(d["obs"]))
         out[name] = {
             "z_rmse": {"task_policy": [_rmse(z, d["z"]) for z in z_task], "prior_mean": _rmse(z_prior, d["z"]),
-                       "label_mean": _rmse(z_const, d["z"])},
+                       "label_mean": _rmse(z_const, d["z"]), "nearest_demo": _rmse(z_near, d["z"])},
             "z_rmse_per_dim": {"task_policy": [round(float(v), 3) for v in
                                                np.sqrt(np.mean(np.square(z_task - d["z"]), axis=(0, 1)))],
                                "prior_mean": [round(float(v), 3) for v in np.sqrt(np.mean(np.square(z_prior - d["z"]), 0))]},
             "action_rmse": {"encoder_z": _rmse(act(d["z"]), d["act"]),
                             "task_policy": [_rmse(act(z), d["act"]) for z in z_task],
-                            "prior_mean": _rmse(act(z_prior), d["act"]), "label_mean": _rmse(act(z_const), d["act"])},
+                            "prior_mean": _rmse(act(z_prior), d["act"]), "label_mean": _rmse(act(z_const), d["act"]),
+                            "nearest_demo": _rmse(act(z_near), d["act"])},
         }
     return out
 

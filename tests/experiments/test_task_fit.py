@@ -43,7 +43,20 @@ def test_fit_report_errors_by_hand_and_a_learnable_z(from_prior):
         # a linear z is learnt: far below the constant's error on unseen windows too (the prior's
         # net here is 8 wide, the fresh MLP 32: it fits less closely)
         assert max(r["z_rmse"]["task_policy"]) < (0.3 if from_prior else 0.1) * r["z_rmse"]["label_mean"]
+        if name == "train":  # each training window is its own nearest one
+            assert r["z_rmse"]["nearest_demo"] == 0.0
     assert out["windows"] == {"train": 400, "test": 200}
+
+
+def test_nearest_labels_scale_each_dimension_by_its_training_std():
+    s0 = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 1.0]])  # std 1.89 in x, 0.47 in y
+    z = np.array([[1.0], [2.0], [3.0]])
+    # (3, 0.9) lies nearest (4, 0) raw (1.35 against 3.00), but scaled by the stds nearest
+    # (0, 1) (1.60 against 1.98): the third row's z
+    got = T.nearest_labels(s0, z, np.array([[3.0, 0.9], [0.1, 0.1], [3.9, 0.1]]))
+    np.testing.assert_array_equal(got[:, 0], [3.0, 1.0, 2.0])
+    const = np.array([[1.0, 5.0], [2.0, 5.0]])  # a constant dimension counts as scale 1
+    np.testing.assert_array_equal(T.nearest_labels(const, z[:2], np.array([[1.9, 5.0]]))[:, 0], [2.0])
 
 
 def test_labelled_uses_the_encoder_mean():
