@@ -755,6 +755,16 @@ def return_bounds(reward_scale: float, reward_shift: float, discount: float,
     return lo, hi
 
 
+def reward_shaping(cfg: OfflineConfig) -> str | None:
+    """The results file's line on the critic's reward (None for BC, which has no critic)."""
+    if cfg.method == "bc":
+        return None
+    line = f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}"
+    if cfg.flip_terminal is not None:
+        line += f"; the step into a flip ends the episode with r' = {cfg.flip_terminal:g}"
+    return line
+
+
 def end_at_flips(cfg: OfflineConfig, ds):
     """The offline-RL data under --flip-terminal: each episode ends at the step into its first
     upside-down ant state, a terminal whose reward shapes to the flag's value; else `ds`."""
@@ -1030,9 +1040,7 @@ def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple |
         "config": dataclasses.asdict(cfg),
         "learner_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(c["lcfg"]).items()},
         "learner_hparams": hparams,
-        "reward_shaping": (f"r' = {cfg.reward_scale} * r + {cfg.reward_shift}" + (
-            "" if cfg.flip_terminal is None else f"; the step into a flip ends the episode with r' = {cfg.flip_terminal:g}")
-        ) if cfg.method != "bc" else None,
+        "reward_shaping": reward_shaping(cfg),
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (c["argv"] or [])),
         "wall_clock_s": c["wall"], "timings": c["timings"], "device": device_name(),
         "data": c["data_meta"], "integrator": integrator_label(cfg.env, cfg.integrator),

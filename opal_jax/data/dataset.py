@@ -303,13 +303,17 @@ class Dataset:
         rows = offsets + np.arange(int(lengths.sum()))
         return self._take_rows(rows, self.timeouts, source)
 
-    def _take_rows(self, rows: np.ndarray, timeouts: np.ndarray, source: str | None) -> Dataset:
-        """Rows `rows` of every field, with `timeouts` (N,) for the time-out flags; the dataset's
-        unflagged last row becomes a time-out, so every episode stays closed."""
-        timeouts = (timeouts | (self.dones & ~self.terminals))[rows]
+    def _take_rows(self, rows: np.ndarray, timeouts: np.ndarray, source: str | None,
+                   terminals: np.ndarray | None = None, rewards: np.ndarray | None = None) -> Dataset:
+        """Rows `rows` of every field, with `timeouts` (N,) for the time-out flags (and `terminals`,
+        `rewards` (N,) in place of the dataset's, when given); the dataset's unflagged last row
+        becomes a time-out, so every episode stays closed."""
+        terminals = self.terminals if terminals is None else terminals
+        rewards = self.rewards if rewards is None else rewards
+        timeouts = (timeouts | (self.dones & ~terminals))[rows]
         return dataclasses.replace(
             self, observations=self.observations[rows], actions=self.actions[rows],
-            rewards=self.rewards[rows], terminals=self.terminals[rows], timeouts=timeouts,
+            rewards=rewards[rows], terminals=terminals[rows], timeouts=timeouts,
             infos={k: v[rows] for k, v in self.infos.items()},
             next_observations=None if self.next_observations is None else self.next_observations[rows],
             source=self.source if source is None else source)
@@ -327,6 +331,8 @@ class Dataset:
                                source=self.source, field="bad")
         if before < 0:
             raise ConfigError(f"cut_episodes: before={before} must be >= 0")
+        if terminal_reward is not None and not np.isfinite(terminal_reward):
+            raise ConfigError(f"cut_episodes: terminal_reward={terminal_reward} must be finite")
         starts, ends = self.episode_starts, self.episode_ends
         episode_of = np.repeat(np.arange(self.num_episodes), self.episode_lengths)
         first_bad = ends.copy()
@@ -337,17 +343,13 @@ class Dataset:
         if rows.size == 0:
             raise DatasetError("cut_episodes: every episode was cut to nothing", source=self.source, field="episodes")
         timeouts = self.timeouts.copy()
-        cut = (new_end < ends) & (new_end > starts)
+        last = new_end[(new_end < ends) & (new_end > starts)] - 1  # the new last row of each cut episode
         if terminal_reward is None:
-            timeouts[new_end[cut] - 1] = True
+            timeouts[last] = True
             return self._take_rows(rows, timeouts, source)
-        if not np.isfinite(terminal_reward):
-            raise ConfigError(f"cut_episodes: terminal_reward={terminal_reward} must be finite")
-        last = new_end[cut] - 1
         terminals, rewards = self.terminals.copy(), self.rewards.copy()
-        terminals[last], timeouts[last], rewards[last] = True, False, terminal_reward
-        return dataclasses.replace(self, terminals=terminals, timeouts=timeouts, rewards=rewards)._take_rows(
-            rows, timeouts, source)
+        terminals[last], rewards[last] = True, terminal_reward
+        return self._take_rows(rows, timeouts, source, terminals=terminals, rewards=rewards)
 
     def split_episodes(self, val_fraction: float, seed: int = 0) -> tuple[Dataset, Dataset]:
         """Random split by whole episodes -> (train, val); both keep the original episode order.

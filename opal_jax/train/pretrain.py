@@ -187,7 +187,7 @@ def cut_flips(ds, before: int, terminal_reward: float | None = None):
     if ds.obs_dim != OBS_SIZE:
         raise ConfigError(f"{what} needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
     bad = np.asarray(upside_down(ds.observations))
-    flipped = int(np.sum(np.maximum.reduceat(bad, ds.episode_starts))) if len(ds) else 0
+    flipped = int(np.sum(np.maximum.reduceat(bad, ds.episode_starts)))  # a Dataset has >= 1 row
     cut = ds.cut_episodes(bad, before, source=f"{ds.source} [cut at flips]", terminal_reward=terminal_reward)
     print(f"{what}: {flipped} of {ds.num_episodes} episodes flip; {len(cut)} of {len(ds)} rows kept, "
           f"{cut.num_episodes} episodes" + ("" if terminal_reward is None else

@@ -613,6 +613,10 @@ def test_flip_terminal_ends_the_flipping_episode_with_the_shaped_reward_asked_fo
     g = behaviour_returns(cut, 0.99, 10.0, -5.0)[20]
     assert g == pytest.approx(-5 * (1 + 0.99 + 0.99**2 + 0.99**3) - 200 * 0.99**4)
     assert offline.end_at_flips(dataclasses.replace(cfg, flip_terminal=None), ds) is ds
+    # the results file's reward line names the flip's value; BC has no critic, so no line
+    assert offline.reward_shaping(cfg) == "r' = 10.0 * r + -5.0; the step into a flip ends the episode with r' = -200"
+    assert offline.reward_shaping(dataclasses.replace(cfg, flip_terminal=None)) == "r' = 10.0 * r + -5.0"
+    assert offline.reward_shaping(dataclasses.replace(cfg, method="bc")) is None
     for bad, match in ((dict(flip_terminal=float("nan")), "finite"), (dict(method="bc"), "bc"),
                        (dict(reward_scale=0.0), "reward-scale 0")):
         with pytest.raises(ConfigError, match=match):
