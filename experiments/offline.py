@@ -770,7 +770,7 @@ def end_at_flips(cfg: OfflineConfig, ds):
     upside-down ant state, a terminal whose reward shapes to the flag's value; else `ds`."""
     if cfg.flip_terminal is None:
         return ds
-    from opal_jax.train.pretrain import cut_flips
+    from opal_jax.envs.antmaze import cut_flips
 
     raw = (cfg.flip_terminal - cfg.reward_shift) / cfg.reward_scale  # shaped: scale * raw + shift
     return cut_flips(ds, 0, terminal_reward=raw)

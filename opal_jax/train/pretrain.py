@@ -176,25 +176,6 @@ def _start_params(init_from: str | None, cfg: opal.OPALConfig):
     return prim.params
 
 
-def cut_flips(ds, before: int, terminal_reward: float | None = None):
-    """`ds` with every episode cut at its first upside-down ant state, `before` steps earlier
-    (Dataset.cut_episodes); prints what was cut. With `terminal_reward` the step into the flip
-    ends its episode as a terminal with that reward (else the cut is a time-out). ConfigError
-    unless the observations are AntMaze's (qpos 15 + qvel 14, the torso quaternion at 3:7)."""
-    from opal_jax.envs.antmaze import OBS_SIZE, upside_down
-
-    what = "cut_flips" if terminal_reward is None else "flip_terminal"
-    if ds.obs_dim != OBS_SIZE:
-        raise ConfigError(f"{what} needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
-    bad = np.asarray(upside_down(ds.observations))
-    flipped = int(np.sum(np.maximum.reduceat(bad, ds.episode_starts)))  # a Dataset has >= 1 row
-    cut = ds.cut_episodes(bad, before, source=f"{ds.source} [cut at flips]", terminal_reward=terminal_reward)
-    print(f"{what}: {flipped} of {ds.num_episodes} episodes flip; {len(cut)} of {len(ds)} rows kept, "
-          f"{cut.num_episodes} episodes" + ("" if terminal_reward is None else
-                                            f", each flip a terminal with reward {terminal_reward:g}"), flush=True)
-    return cut
-
-
 def _load(dataset):
     if isinstance(dataset, (str, os.PathLike)):
         from opal_jax.data.loaders import load_dataset
@@ -242,6 +223,8 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
     else:
         train_ds = ds
     if config.cut_flips >= 0:
+        from opal_jax.envs.antmaze import cut_flips  # mujoco is imported only for ant data
+
         train_ds = cut_flips(train_ds, config.cut_flips)
     data = train_ds.to_device(cfg.c)
 

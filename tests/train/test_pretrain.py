@@ -164,11 +164,6 @@ def test_cut_flips_trains_on_the_upright_part_of_ant_episodes(tmp_path):
     timeouts = np.zeros(40, bool)
     timeouts[[19, 39]] = True
     ds = Dataset.from_arrays(obs, np.zeros((40, 8), np.float32), timeouts=timeouts)
-    cut = pt.cut_flips(ds, before=2)
-    np.testing.assert_array_equal(cut.episode_lengths, [20, 3])  # rows 20-22 of episode 1
-    np.testing.assert_array_equal(cut.observations, obs[:23])
-    with pytest.raises(ConfigError, match="AntMaze"):
-        pt.cut_flips(Dataset.from_arrays(obs[:, :4], np.zeros((40, 2), np.float32)), before=0)
     # wired into pretrain: only the cut training set's windows are sampled (c = 5: 16 of them,
     # the 3 kept rows of episode 1 hold no window; uncut there would be 16 + 16)
     pt.pretrain(ds, pt.PretrainConfig(c=5, hidden=8, latent_dim=2, batch_size=4, num_updates=2, log_every=2,
