@@ -39,6 +39,7 @@ import os
 import shlex
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -256,6 +257,11 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
                               f"--reward-scale {out.reward_scale} has none to shape")
     if out.discount is None or not 0.0 < out.discount < 1.0:  # 1 has no bounded return (critic check, tail)
         raise ConfigError(f"--discount must be in (0, 1), got {out.discount}")
+    never = min(out.reward_shift or 0.0, 0.0) / (1.0 - out.discount)  # the return of never reaching the goal
+    if out.flip_terminal is not None and out.flip_terminal > never:
+        warnings.warn(f"--flip-terminal {out.flip_terminal:g} is above the return of never reaching the goal "
+                      f"({never:g} under r' = {out.reward_scale:g} r + {out.reward_shift:g}, discount {out.discount:g}): "
+                      f"an early flip is worth more to the critic than an upright failure", stacklevel=2)
     for k in ("num_updates", "eval_episodes", "batch_size", "c", "latent_dim"):
         if getattr(out, k) is None or getattr(out, k) < 1:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 1, got {getattr(out, k)}")

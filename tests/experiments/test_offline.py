@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import shutil
+import warnings
 
 import jax
 import numpy as np
@@ -623,6 +624,14 @@ def test_flip_terminal_ends_the_flipping_episode_with_the_shaped_reward_asked_fo
             offline.resolve(dataclasses.replace(cfg, **bad))
     with pytest.raises(ConfigError, match="AntMaze"):
         offline.end_at_flips(cfg, Dataset.from_arrays(np.zeros((10, 4), np.float32), np.zeros((10, 2), np.float32)))
+    # under 10 r - 5 with discount 0.99 never reaching the goal is worth -500: -200 would make a
+    # flip the better failure, so resolve warns; -1000 (and -200 under r - 1, where it is -100) does not
+    with pytest.warns(UserWarning, match="above the return of never reaching the goal"):
+        offline.resolve(dataclasses.replace(cfg, discount=0.99))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        offline.resolve(dataclasses.replace(cfg, discount=0.99, flip_terminal=-1000.0))
+        offline.resolve(dataclasses.replace(cfg, discount=0.99, reward_scale=1.0, reward_shift=-1.0))
 
 
 def test_critic_check_flags_only_the_runs_whose_last_q_is_far_outside_the_bounds():
