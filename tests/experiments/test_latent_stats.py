@@ -4,11 +4,13 @@ import json
 
 import jax
 import numpy as np
+import pytest
 
 from experiments.cpu import latent_stats as L
 from opal_jax.agents.opal import OPALConfig, init_params
 from opal_jax.data.dataset import Dataset
 from opal_jax.data.windows import all_windows, window_starts
+from opal_jax.errors import ConfigError
 from opal_jax.primitives import Primitives
 
 
@@ -39,3 +41,30 @@ def test_latent_stats_match_the_encoder_on_every_window(tmp_path):
     prim.save(str(tmp_path / "prim"))
     assert L.main([str(tmp_path / "prim"), str(tmp_path / "d.hdf5"), "--windows", "1000", "--out", str(tmp_path / "s.json")]) == 0
     assert json.load(open(tmp_path / "s.json")) == json.loads(json.dumps(out))
+
+
+def test_by_flips_splits_the_windows_at_each_episodes_first_flip():
+    rng = np.random.default_rng(1)
+    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
+    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
+    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]  # episode 1 (rows 20-39) turns over at row 25
+    obs[28, 3:7] = [1.0, 0.0, 0.0, 0.0]  # and back, for a step: still after the first flip
+    timeouts = np.zeros(40, bool)
+    timeouts[[19, 39]] = True
+    ds = Dataset.from_arrays(obs, rng.uniform(-1, 1, (40, 8)).astype(np.float32), timeouts=timeouts)
+    np.testing.assert_array_equal(L.flip_rows(ds), np.arange(40) >= 25)
+    cfg = OPALConfig(obs_dim=29, act_dim=8, c=5, latent_dim=3, hidden=8, gru_layers=1)
+    prim = Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
+    out = L.latent_stats(prim, ds, num_windows=10**6, chunk=7, by_flips=True, beyond=0.0)
+    # 16 windows per episode; episode 1's starts 21..24 run into row 25, 25..35 start after it
+    split = out["by_flips"]
+    assert [split[k]["windows"] for k in ("upright", "into_flip", "after_flip")] == [17, 4, 11]
+    assert split["after_flip"]["fraction_abs_beyond_0"] == 1.0  # every |mu| > 0
+    assert split["after_flip"]["share_of_all_abs_beyond_0"] == round(11 / 32, 4)
+    w = all_windows(ds, 5)
+    mu = np.asarray(prim.encode(w.observations, w.actions)[0])
+    into = (window_starts(ds, 5) + 4 >= 25) & (window_starts(ds, 5) < 25)
+    np.testing.assert_allclose(split["into_flip"]["abs_posterior_mean_q0.999_all_dims"],
+                               np.quantile(np.abs(mu[into]), 0.999), atol=1e-3)
+    with pytest.raises(ConfigError, match="AntMaze"):
+        L.latent_stats(prim, Dataset.from_arrays(obs[:, :4], np.zeros((40, 8), np.float32)), by_flips=True)
