@@ -19,6 +19,8 @@ def test_every_flag_of_the_argparse_commands_has_a_docstring(config):
     (["pretrain", "--dataset", "{tmp}/nope.hdf5"], "pretrain: DatasetError: {tmp}/nope.hdf5: no such file"),
     (["primitives", "check", "--primitives", "{tmp}", "--dataset", "{tmp}/nope.hdf5", "--env", "pointmaze-umaze"],
      "primitives check: CheckpointError: {tmp} is not a saved Primitives directory"),
+    (["primitives", "check", "--primitives", "{tmp}", "--dataset", "{tmp}/nope.hdf5", "--env", "pointmaze-umaze",
+      "--oracle-noise", "0.3"], "primitives check: ConfigError: --oracle-noise 0.3 noises the oracle's z: give --oracle-episodes"),
 ])
 def test_bad_input_is_one_line_on_stderr_and_exit_code_2(tmp_path, capsys, argv, expected):
     from opal_jax.cli import main

@@ -360,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--replay-episodes {args.replay_episodes} must be >= 0")
     if args.oracle_episodes < 0:
         raise ConfigError(f"--oracle-episodes {args.oracle_episodes} must be >= 0")
+    if args.oracle_noise and not args.oracle_episodes:
+        raise ConfigError(f"--oracle-noise {args.oracle_noise:g} noises the oracle's z: give --oracle-episodes N too")
     from opal_jax.data.loaders import load_dataset
     from opal_jax.envs.registry import integrator_label, make_controller, make_env, resolve_integrator
 
