@@ -21,6 +21,7 @@ from opal_jax.data import Dataset
 from opal_jax.envs import antmaze
 from opal_jax.envs.maps import get_maze
 from opal_jax.errors import ConfigError
+from tests.envs.ant_data import flipping_ant_dataset
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -194,18 +195,12 @@ def test_upside_down_reads_the_torso_quaternion(env, jitted):
 
 
 def test_cut_flips_ends_each_episode_before_its_first_flip():
-    rng = np.random.default_rng(0)
-    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
-    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
-    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]  # episode 1 (rows 20-39) turns over at row 25
-    timeouts = np.zeros(40, bool)
-    timeouts[[19, 39]] = True
-    ds = Dataset.from_arrays(obs, np.zeros((40, 8), np.float32), timeouts=timeouts)
+    ds = flipping_ant_dataset()  # episode 1 (rows 20-39) turns over at row 25
     cut = antmaze.cut_flips(ds, before=2)
     np.testing.assert_array_equal(cut.episode_lengths, [20, 3])  # rows 20-22 of episode 1
-    np.testing.assert_array_equal(cut.observations, obs[:23])
+    np.testing.assert_array_equal(cut.observations, ds.observations[:23])
     with pytest.raises(ConfigError, match="AntMaze"):
-        antmaze.cut_flips(Dataset.from_arrays(obs[:, :4], np.zeros((40, 2), np.float32)), before=0)
+        antmaze.cut_flips(Dataset.from_arrays(ds.observations[:, :4], np.zeros((40, 2), np.float32)), before=0)
 
 
 def test_observation_layout_and_eval_protocol(env, jitted):

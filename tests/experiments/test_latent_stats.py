@@ -12,6 +12,7 @@ from opal_jax.data.dataset import Dataset
 from opal_jax.data.windows import all_windows, window_starts
 from opal_jax.errors import ConfigError
 from opal_jax.primitives import Primitives
+from tests.envs.ant_data import flipping_ant_dataset
 
 
 def test_latent_stats_match_the_encoder_on_every_window(tmp_path):
@@ -45,13 +46,8 @@ def test_latent_stats_match_the_encoder_on_every_window(tmp_path):
 
 def test_by_flips_splits_the_windows_at_each_episodes_first_flip():
     rng = np.random.default_rng(1)
-    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
-    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
-    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]  # episode 1 (rows 20-39) turns over at row 25
-    obs[28, 3:7] = [1.0, 0.0, 0.0, 0.0]  # and back, for a step: still after the first flip
-    timeouts = np.zeros(40, bool)
-    timeouts[[19, 39]] = True
-    ds = Dataset.from_arrays(obs, rng.uniform(-1, 1, (40, 8)).astype(np.float32), timeouts=timeouts)
+    # episode 1 (rows 20-39) turns over at row 25, and back at row 28 for a step: still after the first flip
+    ds = flipping_ant_dataset(actions=rng.uniform(-1, 1, (40, 8)).astype(np.float32), upright_again=(28,))
     np.testing.assert_array_equal(L.flip_rows(ds), np.arange(40) >= 25)
     cfg = OPALConfig(obs_dim=29, act_dim=8, c=5, latent_dim=3, hidden=8, gru_layers=1)
     prim = Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
@@ -67,4 +63,4 @@ def test_by_flips_splits_the_windows_at_each_episodes_first_flip():
     np.testing.assert_allclose(split["into_flip"]["abs_posterior_mean_q0.999_all_dims"],
                                np.quantile(np.abs(mu[into]), 0.999), atol=1e-3)
     with pytest.raises(ConfigError, match="AntMaze"):
-        L.latent_stats(prim, Dataset.from_arrays(obs[:, :4], np.zeros((40, 8), np.float32)), by_flips=True)
+        L.latent_stats(prim, Dataset.from_arrays(ds.observations[:, :4], np.zeros((40, 8), np.float32)), by_flips=True)

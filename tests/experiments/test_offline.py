@@ -13,6 +13,7 @@ import pytest
 from experiments import offline, table
 from opal_jax.data.dataset import Dataset
 from opal_jax.errors import ConfigError
+from tests.envs.ant_data import flipping_ant_dataset
 
 
 def test_presets_fill_unset_flags_and_user_flags_win():
@@ -588,15 +589,9 @@ def test_return_bounds_of_the_shaped_sparse_reward():
 def _ant_dataset():
     """Two AntMaze-shaped episodes of 20 rows; the second turns over at row 25 (a reward at row 30
     comes after it)."""
-    rng = np.random.default_rng(0)
-    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
-    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
-    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]
     rewards = np.zeros(40, np.float32)
     rewards[[10, 30]] = 1.0
-    timeouts = np.zeros(40, bool)
-    timeouts[[19, 39]] = True
-    return Dataset.from_arrays(obs, np.zeros((40, 8), np.float32), rewards=rewards, timeouts=timeouts)
+    return flipping_ant_dataset(rewards=rewards)
 
 
 def test_flip_terminal_ends_the_flipping_episode_with_the_shaped_reward_asked_for():

@@ -14,6 +14,7 @@ from opal_jax.data import Dataset, all_windows
 from opal_jax.errors import CheckpointError, ConfigError
 from opal_jax.train import pretrain as pt
 from opal_jax.train.logging import read_csv
+from tests.envs.ant_data import flipping_ant_dataset
 
 TINY = ["--c", "3", "--hidden", "16", "--latent-dim", "4", "--batch-size", "8", "--log-every", "5",
         "--eval-every", "5", "--checkpoint-every", "5", "--no-progress"]
@@ -157,13 +158,7 @@ def test_decoder_size_flags_reach_the_saved_primitives_and_old_files_load_as_the
 
 
 def test_cut_flips_trains_on_the_upright_part_of_ant_episodes(tmp_path):
-    rng = np.random.default_rng(0)
-    obs = rng.normal(scale=0.1, size=(40, 29)).astype(np.float32)
-    obs[:, 3:7] = [1.0, 0.0, 0.0, 0.0]  # upright torso quaternion (w, x, y, z)
-    obs[25:, 3:7] = [0.0, 1.0, 0.0, 0.0]  # episode 1 (rows 20-39) turns over at row 25
-    timeouts = np.zeros(40, bool)
-    timeouts[[19, 39]] = True
-    ds = Dataset.from_arrays(obs, np.zeros((40, 8), np.float32), timeouts=timeouts)
+    ds = flipping_ant_dataset()  # episode 1 (rows 20-39) turns over at row 25
     # wired into pretrain: only the cut training set's windows are sampled (c = 5: 16 of them,
     # the 3 kept rows of episode 1 hold no window; uncut there would be 16 + 16)
     pt.pretrain(ds, pt.PretrainConfig(c=5, hidden=8, latent_dim=2, batch_size=4, num_updates=2, log_every=2,
