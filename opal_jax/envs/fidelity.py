@@ -183,7 +183,7 @@ def prior_episodes(prim: P.Primitives, env, num_episodes: int, seed: int = 0,
 
 def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_episodes: int, seed: int = 0,
                     horizon: int | None = None, *, z_noise: float = 0.0, planner=None, encode_fn=None,
-                    decode_fn=None) -> dict[str, float]:
+                    decode_fn=None, with_controller: bool = True) -> dict[str, float]:
     """Whole episodes of `env` (its reset, goal, horizon) with z from the oracle of the module
     docstring, and the same episodes driven by `controller` alone. -> {'oracle_episodes',
     'oracle_success', 'controller_success'} and, for envs with `upside_down` (the ant),
@@ -192,7 +192,9 @@ def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_
     `decode_fn(prim, obs, z) -> action` default to the encoder's posterior mean and the primitive
     policy's mode (tests swap in ones with known answers). `z_noise` > 0 adds Gaussian noise of
     that standard deviation to every oracle z (each dimension, fresh each window): how precisely a
-    task policy must pick z ('oracle_z_noise' in the result)."""
+    task policy must pick z ('oracle_z_noise' in the result). `with_controller=False` skips the
+    controller's episodes (and their keys): they do not depend on z, so a sweep over `z_noise`
+    needs them once."""
     from opal_jax.envs.planner import Planner
 
     if num_episodes < 1:
@@ -249,7 +251,7 @@ def oracle_episodes(prim: P.Primitives, env, controller, controller_params, num_
 
     keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
     out: dict[str, float] = {"oracle_episodes": int(num_episodes), "oracle_z_noise": float(z_noise)}
-    for name, oracle in (("oracle", True), ("controller", False)):
+    for name, oracle in (("oracle", True), ("controller", False))[:2 if with_controller else 1]:
         run = jax.jit(jax.vmap(functools.partial(episode, oracle=oracle), in_axes=(None, 0)))
         succeeded, flipped = jax.device_get(run(prim, keys))  # prim an argument, not folded constants
         out[f"{name}_success"] = float(np.mean(np.asarray(succeeded) > 0))

@@ -138,14 +138,14 @@ def test_oracle_episodes_known_answers():
     assert out["controller_success"] == 1.0  # PD + planner reach the umaze goal within 150 steps
     assert out["oracle_success"] == out["controller_success"]
     still = fidelity.oracle_episodes(prim, env, PointPD(), None, 4, horizon=150, encode_fn=first_action,
-                                     decode_fn=lambda p, obs, z: jnp.zeros(2))
-    assert still["oracle_success"] == 0.0 and still["controller_success"] == 1.0
+                                     decode_fn=lambda p, obs, z: jnp.zeros(2), with_controller=False)
+    assert still["oracle_success"] == 0.0 and "controller_success" not in still  # the controller: `out`'s
     # noise on z: 0 leaves the oracle the controller; noise far above the actions' range (the
     # ball's actions are clipped to [-1, 1]) turns the plan into a random walk that misses the goal
     assert out["oracle_z_noise"] == 0.0
     noisy = fidelity.oracle_episodes(prim, env, PointPD(), None, 4, horizon=150, encode_fn=first_action,
-                                     decode_fn=play_z, z_noise=10.0)
-    assert noisy["oracle_z_noise"] == 10.0 and noisy["oracle_success"] < noisy["controller_success"] == 1.0
+                                     decode_fn=play_z, z_noise=10.0, with_controller=False)
+    assert noisy["oracle_z_noise"] == 10.0 and noisy["oracle_success"] < out["controller_success"] == 1.0
     with pytest.raises(ConfigError, match="z_noise"):
         fidelity.oracle_episodes(prim, env, PointPD(), None, 2, horizon=10, z_noise=-1.0)
     cfg5 = OPALConfig(obs_dim=4, act_dim=2, c=C, latent_dim=2, hidden=8, gru_layers=1)
