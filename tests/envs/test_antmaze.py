@@ -239,8 +239,7 @@ def test_observation_layout_and_eval_protocol(env, jitted):
 _FIDELITY = textwrap.dedent("""
     import json, numpy as np, jax, jax.numpy as jnp, mujoco
     from mujoco import mjx
-    from opal_jax.data import Dataset
-from opal_jax.envs import antmaze
+    from opal_jax.envs import antmaze
 
     def simulator(physics):  # the CPU model and its MJX rollout, jitted once for every case on it
         m = antmaze.AntMaze("umaze", physics=physics).mj_model
@@ -300,8 +299,8 @@ def test_mjx_matches_cpu_mujoco():
     the same 50 steps. (Later, a contact that chatters on and off between substeps can be on in
     one simulator only, and the two then part: the wall cases check 50 steps for that.)
     """
-    env = {**os.environ, "JAX_ENABLE_X64": "1", "PYTHONPATH": ROOT,
-           "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}
+    env = {**os.environ, "JAX_ENABLE_X64": "1", "PYTHONPATH": ROOT,  # make test's XLA flags (-O1) kept
+           "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_multi_thread_eigen=false"}
     proc = subprocess.run([sys.executable, "-c", _FIDELITY], env=env, capture_output=True, text=True,
                           timeout=850, cwd=ROOT)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")]
