@@ -17,23 +17,9 @@ import numpy as np
 
 from opal_jax.data.loaders import load_dataset
 from opal_jax.data.windows import all_windows, window_starts
-from opal_jax.errors import ConfigError
+from opal_jax.envs.antmaze import flip_rows
 from opal_jax.primitives import Primitives
 from opal_jax.train.logging import report_json
-
-
-def flip_rows(dataset) -> np.ndarray:
-    """(N,) bool: the rows at or after their episode's first upside-down ant state."""
-    from opal_jax.envs.antmaze import OBS_SIZE, upside_down
-
-    if dataset.obs_dim != OBS_SIZE:
-        raise ConfigError(f"--by-flips needs AntMaze observations ({OBS_SIZE} dims), {dataset.source} has {dataset.obs_dim}")
-    bad = np.asarray(upside_down(dataset.observations))
-    episode_of = np.repeat(np.arange(dataset.num_episodes), dataset.episode_lengths)
-    first = dataset.episode_ends.copy()
-    hits = np.flatnonzero(bad)
-    np.minimum.at(first, episode_of[hits], hits)
-    return np.arange(len(dataset)) >= first[episode_of]
 
 
 def _split_by_flips(mu: np.ndarray, first_row_flipped: np.ndarray, last_row_flipped: np.ndarray,
@@ -52,7 +38,8 @@ def _split_by_flips(mu: np.ndarray, first_row_flipped: np.ndarray, last_row_flip
 
 def latent_stats(prim: Primitives, dataset, num_windows: int = 20_000, seed: int = 0, chunk: int = 2_000,
                  by_flips: bool = False, beyond: float = 3.0) -> dict:
-    after_flip = flip_rows(dataset) if by_flips else None  # its error before the encoder runs
+    # rows at or after the episode's first flip (its error before the encoder runs)
+    after_flip = flip_rows(dataset, "--by-flips") if by_flips else None
     starts = window_starts(dataset, prim.c)
     rng = np.random.default_rng(seed)
     starts = np.sort(rng.choice(starts, min(num_windows, starts.size), replace=False))

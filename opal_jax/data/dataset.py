@@ -318,6 +318,17 @@ class Dataset:
             next_observations=None if self.next_observations is None else self.next_observations[rows],
             source=self.source if source is None else source)
 
+    def first_rows(self, bad: Any) -> np.ndarray:
+        """(E,) int64: each episode's first row where `bad` (N,) is True, or its end row when none is."""
+        bad = np.asarray(bad, bool)
+        if bad.shape != (len(self),):
+            raise DatasetError(f"`bad` has shape {bad.shape}, the dataset has {len(self)} rows",
+                               source=self.source, field="bad")
+        first = self.episode_ends.copy()
+        hits = np.flatnonzero(bad)
+        np.minimum.at(first, np.repeat(np.arange(self.num_episodes), self.episode_lengths)[hits], hits)
+        return first
+
     def cut_episodes(self, bad: Any, before: int = 0, source: str | None = None,
                      terminal_reward: float | None = None) -> Dataset:
         """A new Dataset: each episode up to its first row where `bad` (N,) is True, and `before`
@@ -335,9 +346,7 @@ class Dataset:
             raise ConfigError(f"cut_episodes: terminal_reward={terminal_reward} must be finite")
         starts, ends = self.episode_starts, self.episode_ends
         episode_of = np.repeat(np.arange(self.num_episodes), self.episode_lengths)
-        first_bad = ends.copy()
-        hits = np.flatnonzero(bad)
-        np.minimum.at(first_bad, episode_of[hits], hits)
+        first_bad = self.first_rows(bad)
         new_end = np.where(first_bad < ends, np.maximum(first_bad - before, starts), ends)
         rows = np.flatnonzero(np.arange(len(self)) < new_end[episode_of])
         if rows.size == 0:

@@ -214,15 +214,23 @@ def upside_down(obs: jax.Array) -> jax.Array:
     return 1.0 - 2.0 * (obs[..., 4] ** 2 + obs[..., 5] ** 2) < 0.0
 
 
+def flip_rows(ds, what: str = "flips") -> np.ndarray:
+    """(N,) bool: the rows of `ds` at or after their episode's first upside-down ant state.
+    ConfigError naming `what` unless the observations are AntMaze's (qpos 15 + qvel 14, the
+    torso quaternion at 3:7)."""
+    if ds.obs_dim != OBS_SIZE:
+        raise ConfigError(f"{what} needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
+    first = ds.first_rows(np.asarray(upside_down(ds.observations)))
+    return np.arange(len(ds)) >= np.repeat(first, ds.episode_lengths)
+
+
 def cut_flips(ds, before: int, terminal_reward: float | None = None):
     """`ds` with every episode cut at its first upside-down ant state, `before` steps earlier
     (Dataset.cut_episodes); prints what was cut. With `terminal_reward` the step into the flip
     ends its episode as a terminal with that reward (else the cut is a time-out). ConfigError
-    unless the observations are AntMaze's (qpos 15 + qvel 14, the torso quaternion at 3:7)."""
+    unless the observations are AntMaze's (`flip_rows`)."""
     what = "cut_flips" if terminal_reward is None else "flip_terminal"
-    if ds.obs_dim != OBS_SIZE:
-        raise ConfigError(f"{what} needs AntMaze observations ({OBS_SIZE} dims), {ds.source} has {ds.obs_dim}")
-    bad = np.asarray(upside_down(ds.observations))
+    bad = flip_rows(ds, what)  # its first row in each episode is the first flip's
     flipped = int(np.sum(np.maximum.reduceat(bad, ds.episode_starts)))  # a Dataset has >= 1 row
     cut = ds.cut_episodes(bad, before, source=f"{ds.source} [cut at flips]", terminal_reward=terminal_reward)
     print(f"{what}: {flipped} of {ds.num_episodes} episodes flip; {len(cut)} of {len(ds)} rows kept, "

@@ -195,7 +195,11 @@ def test_upside_down_reads_the_torso_quaternion(env, jitted):
 
 
 def test_cut_flips_ends_each_episode_before_its_first_flip():
-    ds = flipping_ant_dataset()  # episode 1 (rows 20-39) turns over at row 25
+    # episode 1 (rows 20-39) turns over at row 25, and back at row 28 for a step
+    again = flipping_ant_dataset(upright_again=(28,))
+    np.testing.assert_array_equal(again.first_rows(np.asarray(antmaze.upside_down(again.observations))), [20, 25])
+    np.testing.assert_array_equal(antmaze.flip_rows(again), np.arange(40) >= 25)  # still after the first flip
+    ds = flipping_ant_dataset()
     cut = antmaze.cut_flips(ds, before=2)
     np.testing.assert_array_equal(cut.episode_lengths, [20, 3])  # rows 20-22 of episode 1
     np.testing.assert_array_equal(cut.observations, ds.observations[:23])

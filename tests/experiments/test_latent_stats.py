@@ -48,7 +48,6 @@ def test_by_flips_splits_the_windows_at_each_episodes_first_flip():
     rng = np.random.default_rng(1)
     # episode 1 (rows 20-39) turns over at row 25, and back at row 28 for a step: still after the first flip
     ds = flipping_ant_dataset(actions=rng.uniform(-1, 1, (40, 8)).astype(np.float32), upright_again=(28,))
-    np.testing.assert_array_equal(L.flip_rows(ds), np.arange(40) >= 25)
     cfg = OPALConfig(obs_dim=29, act_dim=8, c=5, latent_dim=3, hidden=8, gru_layers=1)
     prim = Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
     out = L.latent_stats(prim, ds, num_windows=10**6, chunk=7, by_flips=True, beyond=0.0)
