@@ -244,7 +244,7 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
             raise ConfigError(f"--{k.replace('_', '-')} must be >= 0 seconds, got {getattr(out, k)}")
     sweep = parse_sweep(out)  # a bad --sweep fails here, before any work
     # the same bounds for a flag's value and for every value a sweep gives it
-    for name, v in ((n, getattr(out, n)) for n in _BOUNDED):
+    for name, v in ((n, getattr(out, n, None)) for n in _BOUNDED):
         if v is not None:
             _check_bound(name, v, f"--{name.replace('_', '-')}")
     for v in sweep[1] if sweep and sweep[0] in _BOUNDED else ():
@@ -268,14 +268,27 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
     return out
 
 
-# flags (and swept names) with a bound: name -> strict (> 0) or not (>= 0)
-_BOUNDED = {"actor_bc_weight": False, "z_scale": True}
+# flags and swept names with a bound: name -> (low, low included, high, high included); the
+# rest (target_gap, the reward's scale and shift, flip_terminal) take any finite value
+_POS, _NONNEG, _UNIT = (0.0, False, math.inf, False), (0.0, True, math.inf, False), (0.0, False, 1.0, False)
+_BOUNDED = {
+    **dict.fromkeys(("actor_lr", "critic_lr", "primitive_lr", "temperature_lr", "alpha_prime_lr", "value_lr", "lr"),
+                    _POS),
+    "polyak": (0.0, False, 1.0, True),  # 1 copies the critic into its target every update
+    "cql_weight": _NONNEG, "alpha_floor": _NONNEG, "actor_bc_weight": _NONNEG, "beta": _NONNEG,
+    # log-parametrised or divided by: strictly positive
+    "alpha_prime_max": _POS, "init_alpha_prime": _POS, "init_temperature": _POS, "cql_temperature": _POS,
+    "max_weight": _POS, "z_scale": _POS,
+    "expectile": _UNIT,
+}
 
 
 def _check_bound(name: str, value: float, where: str) -> None:
-    strict = _BOUNDED[name]
-    if not (value > 0.0 if strict else value >= 0.0):  # NaN fails too
-        raise ConfigError(f"{where}: {name} must be {'>' if strict else '>='} 0, got {value}")
+    lo, lo_in, hi, hi_in = _BOUNDED[name]
+    ok = (value >= lo if lo_in else value > lo) and (value <= hi if hi_in else value < hi)  # NaN fails
+    if not ok:
+        span = f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
+        raise ConfigError(f"{where}: {name} must be in {span}, got {value}")
 
 
 def is_hierarchical(method: str) -> bool:

@@ -38,7 +38,10 @@ def test_presets_fill_unset_flags_and_user_flags_win():
                                   ["--method", "cql_opal", "--eval-policy", "prior_q", "--eval-candidates", "0"],
                                   ["--method", "cql_opal", "--actor-bc-weight", "-0.1"],
                                   ["--method", "cql", "--actor-bc-weight", "nan"],
-                                  ["--method", "cql_opal", "--z-scale", "0"]])
+                                  ["--method", "cql_opal", "--z-scale", "0"],
+                                  ["--method", "cql", "--cql-weight", "-1"], ["--method", "cql", "--actor-lr", "0"],
+                                  ["--method", "iql", "--expectile", "1"], ["--method", "iql", "--beta", "-1"],
+                                  ["--method", "cql_opal", "--primitive-lr=-3e-4"]])
 def test_bad_flags_raise_config_error(argv):
     with pytest.raises(ConfigError):
         offline.resolve(offline.parse_args(argv))
@@ -51,10 +54,29 @@ def test_bad_sweeps_raise_config_error(sweep):
         offline.resolve(offline.parse_args(["--method", "cql", "--sweep", sweep]))
 
 
-@pytest.mark.parametrize("sweep", ["z_scale=0,2", "z_scale=-1,2", "actor_bc_weight=-1,0"])
+@pytest.mark.parametrize("sweep", ["z_scale=0,2", "z_scale=-1,2", "actor_bc_weight=-1,0", "polyak=0.5,1.5",
+                                   "cql_weight=-1,1", "actor_lr=0,1e-4", "init_temperature=0,1", "alpha_floor=-1,0"])
 def test_swept_values_meet_the_flags_bounds(sweep):
     with pytest.raises(ConfigError, match="--sweep"):
         offline.resolve(offline.parse_args(["--method", "cql_opal", "--sweep", sweep]))
+
+
+@pytest.mark.parametrize("method,sweep", [("iql", "expectile=0.5,1"), ("iql", "max_weight=0,10"), ("iql", "beta=-1,3"),
+                                          ("bc", "lr=-1e-3,1e-3")])
+def test_swept_values_meet_their_bounds_for_every_method(method, sweep):
+    with pytest.raises(ConfigError, match=sweep.split("=")[0]):
+        offline.resolve(offline.parse_args(["--method", method, "--sweep", sweep]))
+
+
+def test_every_sweepable_hyperparameter_but_the_target_gap_has_a_bound_and_the_bounds_admit_the_presets():
+    names = {n for m in offline.METHODS for n in offline.sweepable(m)}
+    assert names - set(offline._BOUNDED) == {"target_gap"}  # the Lagrange target may be any finite number
+    # edge values: polyak 1 (a hard copy) and weights of 0 are allowed, as is every preset
+    offline.resolve(offline.parse_args(["--method", "cql_opal", "--sweep", "polyak=0.5,1"]))
+    offline.resolve(offline.parse_args(["--method", "cql", "--sweep", "cql_weight=0,1"]))
+    for env in ("pointmaze-umaze-diverse", "pointmaze-large-diverse", "antmaze-medium-diverse", "antmaze-large-diverse"):
+        for m in offline.METHODS:
+            offline.resolve(offline.parse_args(["--env", env, "--method", m]))
 
 
 def test_a_sweep_names_one_run_dir_and_one_results_file_per_value():
