@@ -31,6 +31,7 @@ import os
 import shlex
 import shutil
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -95,6 +96,12 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     next to `kl_weight * KL`)."""
     bc_steps: int = 20_000
     """BC updates on the dataset for sac_bc's actor."""
+    flip_terminal: float | None = None
+    """AntMaze: end a training episode at the step into a flip (the ant on its back), a terminal
+    with this reward (env units, before --reward-scale) in place of that step's. Evaluation keeps
+    D4RL's protocol. Not the paper's setting; None: off. Keep it below the return of never
+    reaching the goal (0 sparse, about -(maze diagonal) / (1 - gamma) dense), or a flip is the
+    critic's better failure (a warning says so)."""
     evals: int = 10
     """Evaluation points along training (plus the end)."""
     eval_episodes: int = 100
@@ -145,9 +152,36 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"--gamma must be in (0, 1], got {self.gamma}")
         if self.tag and not all(ch.isalnum() or ch in "-_." for ch in self.tag):
             raise ConfigError(f"--tag may hold only letters, digits, '-', '_' and '.', got {self.tag!r}")
+        if self.flip_terminal is not None:
+            self._check_flip_terminal()
+
+    def _check_flip_terminal(self):
+        from opal_jax.envs.maps import get_maze
+        from opal_jax.envs.registry import parse_name
+
+        spec = parse_name(self.env)
+        if spec.robot != "antmaze":
+            raise ConfigError(f"--flip-terminal needs an ant that can flip, not {self.env}")
+        if not math.isfinite(self.flip_terminal):
+            raise ConfigError(f"--flip-terminal must be finite, got {self.flip_terminal}")
+        never = never_reached_return(self.reward, get_maze(spec.maze), self.gamma)
+        if self.flip_terminal > never:
+            warnings.warn(f"--flip-terminal {self.flip_terminal:g} is above the return of never reaching the goal "
+                          f"(~{never:g} with the {self.reward} reward, gamma {self.gamma:g}): an early flip is worth "
+                          f"more to the critic than an upright failure", stacklevel=3)
 
     def result_name(self, method: str) -> str:
         return f"{method}_{self.reward}" + (f"_{self.tag}" if self.tag else "")
+
+
+def never_reached_return(reward: str, maze, gamma: float) -> float:
+    """The discounted return of an episode that never reaches the goal: 0 under the sparse
+    reward; under the dense one (-||g - xy|| per step) at most the maze's diagonal per step, so
+    -diagonal / (1 - gamma) bounds it from below (-diagonal * 1000 steps at gamma 1)."""
+    if reward == "sparse":
+        return 0.0
+    diagonal = maze.scaling * math.hypot(*maze.shape)
+    return -diagonal / (1.0 - gamma) if gamma < 1.0 else -diagonal * maze.horizon
 
 
 def build(cfg: OnlineExpConfig, method: str, prim=None):
@@ -165,26 +199,36 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
                             squash=not latent, actor_hidden=tuple(cfg.actor_hidden),
                             critic_hidden=tuple(cfg.critic_hidden), batch_size=cfg.batch_size)
     fns = _online_fns(env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg), hp,
-                      (prim.c, prim.latent_dim) if latent else None, integrator)
+                      (prim.c, prim.latent_dim) if latent else None, integrator, cfg.flip_terminal)
     steps_per_transition = prim.c if latent else 1
     iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
     return (*fns, prim if latent else None, sac_cfg, iterations)
 
 
+def training_env(env_name: str, reward: str, integrator: str | None = None, flip_terminal: float | None = None):
+    """The unbatched env SAC trains in: the task's env with its time limit (EpisodeWrapper),
+    and with `flip_terminal` a flip ending the episode inside that limit (FlipTerminalWrapper).
+    Evaluation uses the bare env (D4RL's protocol)."""
+    from opal_jax.envs.core import EpisodeWrapper, FlipTerminalWrapper
+
+    base = cached_env(env_name, reward_type=reward, integrator=integrator)
+    inner = base if flip_terminal is None else FlipTerminalWrapper(base, flip_terminal)
+    return EpisodeWrapper(inner, base.horizon)
+
+
 @functools.lru_cache(maxsize=8)
 def _online_fns(env_name: str, reward: str, method: str, sac_cfg, online_cfg, hp, latent: tuple[int, int] | None,
-                integrator: str | None = None):
+                integrator: str | None = None, flip_terminal: float | None = None):
     """sac.make_online_fns for one setting, memoised: the same setting gets the same function
     objects back within a process, so train/loop's memoised jit reuses their compilation (a
     resume, the same experiment called again). `latent` = (c, dim z) for SAC+OPAL; the frozen
-    primitives themselves reach the step as train's `data`, not through these closures."""
+    primitives themselves reach the step as train's `data`, not through these closures.
+    `flip_terminal`: training episodes end at a flip with that reward (FlipTerminalWrapper)."""
     from opal_jax import primitives as P
     from opal_jax.agents import sac
-    from opal_jax.envs.core import EpisodeWrapper
     from opal_jax.envs.hierarchical import LatentActionWrapper
 
-    base = cached_env(env_name, reward_type=reward, integrator=integrator)
-    episodic = EpisodeWrapper(base, base.horizon)
+    episodic = training_env(env_name, reward, integrator, flip_terminal)
     if latent is None:
         return sac.make_online_fns(episodic, sac_cfg, online_cfg, hparams=hp, warmup_with_actor=(method == "sac_bc"))
     c, latent_dim = latent

@@ -179,6 +179,31 @@ class EpisodeWrapper(Wrapper):
         return nstate.replace(reward=reward, done=done, info=info)
 
 
+class FlipTerminalWrapper(Wrapper):
+    """Ends an episode at the step into a flip, a terminal with reward `reward` in place of that
+    step's own: the training-side analogue of `offline --flip-terminal` (the ant on its back
+    cannot get up; Gym's Ant ends such episodes too, `terminate_when_unhealthy`). The env must
+    say when it is flipped (`env.upside_down(obs)`, AntMaze). Not D4RL's protocol: evaluate
+    on the env without it. A step the env itself ends (a success) keeps its own reward.
+    Wrap inside `EpisodeWrapper`, so a flip is a terminal (`truncation` 0), not a time-out.
+    """
+
+    def __init__(self, env: Env, reward: float):
+        super().__init__(env)
+        if not hasattr(env, "upside_down"):
+            raise ConfigError(f"a flip terminal needs an env that reports flips (upside_down), not {type(env).__name__}")
+        reward = float(reward)
+        if not np.isfinite(reward):
+            raise ConfigError(f"the flip terminal's reward must be finite, got {reward}")
+        self.reward = reward
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        nxt = self.env.step(state, action)
+        flip = self.env.upside_down(nxt.obs) & (nxt.done <= 0)
+        return nxt.replace(done=jnp.where(flip, jnp.ones_like(nxt.done), nxt.done),
+                           reward=jnp.where(flip, jnp.asarray(self.reward, nxt.reward.dtype), nxt.reward))
+
+
 class AutoResetWrapper(Wrapper):
     """Resets an env as soon as it is done, with a *fresh* reset (new random start/goal), not a
     replay of the first state as brax does: data collection needs a new start each episode.

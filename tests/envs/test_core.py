@@ -8,7 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from opal_jax.envs.core import AutoResetWrapper, Env, EnvState, EpisodeWrapper, VmapWrapper, wrap_for_training
+from opal_jax.envs.core import (
+    AutoResetWrapper,
+    Env,
+    EnvState,
+    EpisodeWrapper,
+    FlipTerminalWrapper,
+    VmapWrapper,
+    wrap_for_training,
+)
 from opal_jax.errors import ConfigError
 
 pytestmark = pytest.mark.timeout(120)
@@ -66,6 +74,49 @@ def test_termination_at_the_limit_is_not_a_truncation():
     assert [float(x.done) for x in states] == [0, 0, 1]
     assert [float(x.info["truncation"]) for x in states] == [0, 0, 0]
     assert start >= 0  # reset ran
+
+
+class FlippingCounter(Counter):
+    """Counter whose 'ant' is on its back from x = `flip_at` on."""
+
+    def __init__(self, period=1000, flip_at=1e9):
+        super().__init__(period)
+        self.flip_at = flip_at
+
+    def upside_down(self, obs):
+        return obs[..., 0] >= self.flip_at
+
+
+def test_flip_terminal_ends_the_episode_at_the_flip_with_its_reward_as_a_terminal():
+    env = EpisodeWrapper(FlipTerminalWrapper(FlippingCounter(flip_at=3.0), -7.0), episode_length=10)
+    s = env.reset(jax.random.PRNGKey(0)).replace(data=jnp.float32(0.0), obs=jnp.array([0.0]))
+    states = _rollout(env, s, 3)  # x = 1, 2, 3: the third step flips
+    assert [float(x.done) for x in states] == [0, 0, 1]
+    assert [float(x.reward) for x in states] == [1.0, 1.0, -7.0]  # the flip's step: R, not its own reward
+    assert [float(x.info["truncation"]) for x in states] == [0, 0, 0]  # a terminal: no bootstrap
+    # a step the env ends by itself keeps its own reward, flipped or not (x = 7 ends, period 7)
+    both = EpisodeWrapper(FlipTerminalWrapper(FlippingCounter(period=7, flip_at=3.0), -7.0), episode_length=10)
+    s = both.reset(jax.random.PRNGKey(0)).replace(data=jnp.float32(6.0), obs=jnp.array([6.0]))
+    (last,) = _rollout(both, s, 1)
+    assert float(last.done) == 1 and float(last.reward) == 1.0
+    # without the wrapper the flipped counter runs on to the time limit
+    plain = _rollout(EpisodeWrapper(FlippingCounter(flip_at=3.0), episode_length=10),
+                     s.replace(data=jnp.float32(0.0), obs=jnp.array([0.0])), 4)
+    assert [float(x.done) for x in plain] == [0, 0, 0, 0]
+    # batched: each env ends at its own flip
+    vm = VmapWrapper(EpisodeWrapper(FlipTerminalWrapper(FlippingCounter(flip_at=3.0), -7.0), episode_length=10))
+    sb = vm.reset(jax.random.split(jax.random.PRNGKey(1), 2))
+    sb = sb.replace(data=jnp.array([0.0, 1.0]), obs=jnp.array([[0.0], [1.0]]))
+    out = _rollout(vm, sb, 2)
+    np.testing.assert_array_equal(np.asarray(out[1].done), [0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(out[1].reward), [1.0, -7.0])
+
+
+def test_flip_terminal_needs_an_env_that_reports_flips_and_a_finite_reward():
+    with pytest.raises(ConfigError, match="upside_down"):
+        FlipTerminalWrapper(Counter(), -1.0)
+    with pytest.raises(ConfigError, match="finite"):
+        FlipTerminalWrapper(FlippingCounter(), float("nan"))
 
 
 def test_action_repeat_sums_rewards():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 
 import jax
 import numpy as np
@@ -33,6 +34,41 @@ def test_bad_config():
         online.OnlineExpConfig(checkpoint_every=-1)
     assert online.OnlineExpConfig(reward="dense", tag="kl0.01").result_name("sac_opal") == "sac_opal_dense_kl0.01"
     assert online.OnlineExpConfig(reward="sparse").result_name("sac") == "sac_sparse"
+
+
+def test_flip_terminal_is_checked_and_warns_above_the_return_of_never_reaching_the_goal():
+    from opal_jax.envs.maps import get_maze
+
+    with pytest.raises(ConfigError, match="flip"):
+        online.OnlineExpConfig(env="pointmaze-medium", flip_terminal=-10.0)  # a ball cannot flip
+    with pytest.raises(ConfigError, match="finite"):
+        online.OnlineExpConfig(env="antmaze-medium", flip_terminal=float("nan"))
+    # never reaching the goal: 0 sparse; dense at worst the maze's diagonal (4 per cell) every step
+    medium = get_maze("medium")
+    diagonal = 4.0 * np.hypot(*medium.shape)
+    assert online.never_reached_return("sparse", medium, 0.99) == 0.0
+    assert online.never_reached_return("dense", medium, 0.99) == pytest.approx(-diagonal / 0.01)
+    assert online.never_reached_return("dense", medium, 1.0) == pytest.approx(-diagonal * medium.horizon)
+    with pytest.warns(UserWarning, match="above the return of never reaching the goal"):
+        online.OnlineExpConfig(env="antmaze-medium", reward="sparse", flip_terminal=1.0)
+    with pytest.warns(UserWarning, match="above the return of never reaching the goal"):
+        online.OnlineExpConfig(env="antmaze-medium", reward="dense", flip_terminal=-100.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        online.OnlineExpConfig(env="antmaze-medium", reward="sparse", flip_terminal=-1.0)
+        online.OnlineExpConfig(env="antmaze-medium", reward="dense", flip_terminal=-2.0 * diagonal / 0.01)
+
+
+def test_the_training_env_has_the_flip_terminal_inside_the_time_limit_and_evaluation_has_none():
+    from opal_jax.envs.core import EpisodeWrapper, FlipTerminalWrapper
+
+    plain = online.training_env("antmaze-umaze", "sparse")
+    assert isinstance(plain, EpisodeWrapper) and not isinstance(plain.env, FlipTerminalWrapper)
+    flip = online.training_env("antmaze-umaze", "sparse", flip_terminal=-1.0)
+    assert isinstance(flip, EpisodeWrapper) and isinstance(flip.env, FlipTerminalWrapper)
+    assert flip.env.reward == -1.0 and flip.episode_length == flip.env.env.horizon
+    # the evaluation env is the cached bare env, the same object the wrapper holds
+    assert flip.env.env is online.cached_env("antmaze-umaze", reward_type="sparse", integrator=None)
 
 
 def test_iterations_count_low_level_steps():
