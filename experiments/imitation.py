@@ -521,6 +521,10 @@ class ImitationConfig(DataAndPrimitivesConfig):
     z_clip: float = 0.0
     """BC+OPAL: every latent the task policy picks is clipped to the box [-z_clip, z_clip] per
     dimension (after --prior-radius; 0 = off), as CQL+OPAL's task policy is bounded by --z-scale."""
+    replan_every: int = 0
+    """BC+OPAL: the task policy picks a new z every this many low-level steps (0: every c, the
+    paper's). 1 re-picks it at every step, from the state the ant is in (the decoder
+    pi(a|s,z) has no clock, so each step is a window's first). Not the paper's setting."""
     eval_sampled: bool = False
     """Also evaluate the stochastic policy (z, or for the BC baselines the action, sampled from
     the fitted Gaussian) on the same episodes: `final_success_sampled` next to `final_success`
@@ -556,7 +560,7 @@ class ImitationConfig(DataAndPrimitivesConfig):
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
         for name in ("obs_noise", "demo_extend", "task_pretrain_steps", "task_pretrain_windows", "prior_radius",
-                     "z_clip"):
+                     "z_clip", "replan_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
@@ -699,6 +703,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         t0 = time.time()
         prim = get_primitives(cfg.primitive_settings(env_id), dataset, cfg.progress)
         c = prim.c
+        if cfg.replan_every > c:
+            raise ConfigError(f"--replan-every {cfg.replan_every}: at most c = {c}, the primitives' window")
         win = demo_windows(demo_ds, c)
         key = None if cfg.label == "mean" else jax.random.PRNGKey(cfg.demo_seed + 1)
         # prim is an argument, not a closed-over constant: XLA would constant-fold the encoder's
@@ -734,7 +740,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                 zz = dist.sample(k) if sampled else dist.mode()
                 return constrain_z(prim, obs, zz, cfg.prior_radius, cfg.z_clip)
 
-            return hierarchical_policy(task_fn, decode_fn, c)
+            return hierarchical_policy(task_fn, decode_fn, cfg.replan_every or c)
 
         tag = result_tag("bc_opal", cfg.tag_suffix)
         evals = evaluate_all(tag, policy_of, HierarchicalParams(res.state.task.params, res.state.decoder),

@@ -170,8 +170,9 @@ def task_policy(params, obs, key):
     return params * (jnp.array([0.8, 0.5]) - obs)
 
 
-def test_hierarchical_policy_rollout_equals_stepping_by_hand():
-    c, T = 4, 18
+@pytest.mark.parametrize("c", [4, 1])  # 1: a new z at every step (imitation --replan-every 1)
+def test_hierarchical_policy_rollout_equals_stepping_by_hand(c):
+    T = 18
     env = ToyLine()
     pol = hierarchical_policy(task_policy, decode, c)
     params = HierarchicalParams(task=jnp.asarray(2.0), primitive=jnp.asarray(0.1))

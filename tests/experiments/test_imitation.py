@@ -103,7 +103,7 @@ def test_bad_config():
         imitation.ImitationConfig(task_init="zeros")
     with pytest.raises(ConfigError, match="give one"):
         imitation.ImitationConfig(task_init="prior", task_pretrain_steps=10)
-    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius", "z_clip"):
+    for flag in ("obs_noise", "task_pretrain_steps", "task_pretrain_windows", "prior_radius", "z_clip", "replan_every"):
         with pytest.raises(ConfigError, match=flag.replace("_", "-")):
             imitation.ImitationConfig(**{flag: -1})
 
@@ -216,7 +216,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
             "--primitives", str(tmp_path / "prim"), "--c", "5", "--latent-dim", "2", "--opal-hidden", "16",
             "--gru-layers", "1", "--opal-steps", "20", "--finetune-steps", "5", "--policy-hidden", "16", "16", "--bc-steps", "20",
             "--pretrain-bc-steps", "20", "--batch-size", "32",
-            "--obs-noise", "0.1", "--demo-extend", "3", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--z-clip", "3.0", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
+            "--obs-noise", "0.1", "--demo-extend", "3", "--task-pretrain-steps", "10", "--task-pretrain-windows", "40", "--eval-sampled", "--prior-radius", "2.0", "--z-clip", "3.0", "--replan-every", "2", "--eval-episodes", "4", "--eval-horizon", "100", "--out", str(out),
             "--tag-suffix", "_tiny", "--no-progress", "--run-dir", str(tmp_path / "runs")]
     assert imitation.main(argv) == 0
     for m in ("bc_opal", "bc_pretrained"):  # each finished method's record in the run dir
@@ -233,6 +233,7 @@ def test_pointmaze_demos_and_tiny_cli_run(tmp_path):
     assert (tmp_path / "prim" / "config.json").exists()
     res = json.loads((out / "pointmaze-umaze-diverse" / "il_bc_opal_tiny.json").read_text())
     assert res["task_pretrain_windows"] == 40 and res["config"]["obs_noise"] == 0.1
+    assert res["config"]["replan_every"] == 2
     for method in ("bc_opal", "bc_pretrained"):  # --eval-sampled: the stochastic policy too, same episodes
         res = json.loads((out / "pointmaze-umaze-diverse" / f"il_{method}_tiny.json").read_text())
         assert len(res["final_success_sampled"]) == 2 and all(0.0 <= s <= 1.0 for s in res["final_success_sampled"])
