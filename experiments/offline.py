@@ -172,6 +172,11 @@ class OfflineConfig:
     of the twin Qs), an EMaQ-style choice that keeps z where the data's latents are; eval/success_prior_q."""
     eval_candidates: int = 16
     """latents drawn from the prior per choice under --eval-policy prior_q."""
+    eval_replan: int = 0
+    """CQL+OPAL: in evaluation the task policy picks a new z every this many low-level steps (0:
+    every c, the paper's). 1 re-picks it at every step from the state the agent is in (the
+    primitive policy pi(a|s,z) has no clock, so each step is a window's first); not the paper's
+    setting. Logged as eval/success_replan<K>, so a run's curves stay apart."""
     log_every: int | None = None
     """updates per jitted chunk (training metrics averaged over it)."""
     run_dir: str | None = None
@@ -195,7 +200,8 @@ class OfflineConfig:
 
 # settings that do not enter the trained state: a run dir resumes under any of them (a larger
 # --num-updates continues the run)
-_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "eval_policy", "eval_candidates", "save_dataset", "run_dir",
+_NOT_TRAINING = ("num_updates", "eval_every", "eval_episodes", "eval_seed", "eval_policy", "eval_candidates", "eval_replan",
+                 "save_dataset", "run_dir",
                  "results_dir", "tag", "time_limit", "eval_reserve", "devices", "progress")
 # settings that change neither the trained state nor its evaluation: a finished run called again
 # under any of them is skipped (`finished_run`)
@@ -235,6 +241,10 @@ def resolve(cfg: OfflineConfig) -> OfflineConfig:
                           f"not --method {out.method}")
     if isinstance(out.eval_candidates, bool) or not isinstance(out.eval_candidates, int) or out.eval_candidates < 1:
         raise ConfigError(f"--eval-candidates must be an int >= 1, got {out.eval_candidates!r}")
+    if isinstance(out.eval_replan, bool) or not isinstance(out.eval_replan, int) or not 0 <= out.eval_replan <= out.c:
+        raise ConfigError(f"--eval-replan must be an int in [0, c = {out.c}] (0: every c steps), got {out.eval_replan!r}")
+    if out.eval_replan and not is_hierarchical(out.method):
+        raise ConfigError(f"--eval-replan picks latents: --method {out.method} has none")
     if out.z_bound not in ("tanh", "none"):
         raise ConfigError(f"--z-bound must be 'tanh' or 'none', got {out.z_bound!r}")
     # the ant integrator for generated data and evaluation (None = Euler): the flag or the dataset's
@@ -367,10 +377,11 @@ def parse_sweep(cfg: OfflineConfig) -> tuple[str, tuple[float, ...]] | None:
 EVAL_POLICIES = ("mode", "sample", "prior_q")
 
 
-def eval_metric_suffix(eval_policy: str) -> str:
+def eval_metric_suffix(eval_policy: str, replan: int = 0) -> str:
     """'' for the mode (eval/success), '_sampled' for --eval-policy sample (eval/success_sampled),
-    '_prior_q' for prior_q: a run evaluated several ways keeps its curves apart in its eval CSV."""
-    return {"mode": "", "sample": "_sampled"}.get(eval_policy, f"_{eval_policy}")
+    '_prior_q' for prior_q, then '_replan<K>' for --eval-replan K: a run evaluated several ways
+    keeps its curves apart in its eval CSV."""
+    return {"mode": "", "sample": "_sampled"}.get(eval_policy, f"_{eval_policy}") + (f"_replan{replan}" if replan else "")
 
 
 @functools.lru_cache(maxsize=16)
@@ -713,14 +724,16 @@ def make_evaluator(cfg: OfflineConfig, act, *, prim_config=None):
     from opal_jax.envs.registry import parse_name
 
     return _evaluator(parse_name(cfg.env).env_name, int(cfg.eval_episodes), act, prim_config, cfg.integrator,
-                      cfg.eval_policy != "mode")
+                      cfg.eval_policy != "mode", int(cfg.eval_replan))
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None, keyed: bool = False):
+def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str | None = None, keyed: bool = False,
+               replan: int = 0):
     """`make_evaluator`, memoised on (env, episodes, act, primitive config): `act` comes from
     `_learner_fns` (or `prior_q_act`), so the same setting gets the same jitted evaluator back.
-    `keyed`: `act` gets a key (it samples), else None (the mode)."""
+    `keyed`: `act` gets a key (it samples), else None (the mode). `replan`: z every this many
+    steps (0: every c)."""
     from opal_jax.envs import eval as ev
     from opal_jax.envs.registry import make_env
 
@@ -732,7 +745,7 @@ def _evaluator(env_name: str, episodes: int, act, prim_config, integrator: str |
 
         # the primitive policy acts with its mode: the stochasticity of the task policy is in z
         decode = lambda p, o, z, k: opal.primitive_action({"decoder": p}, prim_config, o, z, None)
-        policy = hierarchical_policy(lambda p, o, k: act(p, o, k if keyed else None), decode, prim_config.c)
+        policy = hierarchical_policy(lambda p, o, k: act(p, o, k if keyed else None), decode, replan or prim_config.c)
         run = ev.make_evaluator(env, policy, E, init_carry=policy.init(prim_config.latent_dim), num_trajectories=E)
     else:
         run = ev.make_evaluator(env, lambda p, o, k: act(p, o, k if keyed else None), E, num_trajectories=E)
@@ -940,7 +953,7 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     eval_log: dict[int, dict] = {}
     eval_seconds: list[float] = []
     eval_key = jax.random.PRNGKey(cfg.eval_seed)
-    sfx = eval_metric_suffix(cfg.eval_policy)
+    sfx = eval_metric_suffix(cfg.eval_policy, cfg.eval_replan)
 
     def eval_fn(state, step):
         t = time.time()
@@ -1063,7 +1076,8 @@ def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple |
         "command": "python -m opal_jax offline " + " ".join(shlex.quote(a) for a in (c["argv"] or [])),
         "wall_clock_s": c["wall"], "timings": c["timings"], "device": device_name(),
         "data": c["data_meta"], "integrator": integrator_label(cfg.env, cfg.integrator),
-        "eval_episodes": int(cfg.eval_episodes), "eval_policy": cfg.eval_policy, "plots": [curve_png, heat_png],
+        "eval_episodes": int(cfg.eval_episodes), "eval_policy": cfg.eval_policy, "eval_replan": int(cfg.eval_replan),
+        "plots": [curve_png, heat_png],
         "run_dir": c["run_dir"], "date": utc_now(),
         **extra,
     }

@@ -41,7 +41,8 @@ def test_presets_fill_unset_flags_and_user_flags_win():
                                   ["--method", "cql_opal", "--z-scale", "0"],
                                   ["--method", "cql", "--cql-weight", "-1"], ["--method", "cql", "--actor-lr", "0"],
                                   ["--method", "iql", "--expectile", "1"], ["--method", "iql", "--beta", "-1"],
-                                  ["--method", "cql_opal", "--primitive-lr=-3e-4"]])
+                                  ["--method", "cql_opal", "--primitive-lr=-3e-4"],
+                                  ["--method", "cql", "--eval-replan", "1"], ["--method", "cql_opal", "--eval-replan", "11"]])
 def test_bad_flags_raise_config_error(argv):
     with pytest.raises(ConfigError):
         offline.resolve(offline.parse_args(argv))
@@ -77,6 +78,13 @@ def test_every_sweepable_hyperparameter_but_the_target_gap_has_a_bound_and_the_b
     for env in ("pointmaze-umaze-diverse", "pointmaze-large-diverse", "antmaze-medium-diverse", "antmaze-large-diverse"):
         for m in offline.METHODS:
             offline.resolve(offline.parse_args(["--env", env, "--method", m]))
+
+
+def test_each_evaluation_setting_logs_under_its_own_metric():
+    names = {offline.eval_metric_suffix(p, k) for p in offline.EVAL_POLICIES for k in (0, 1, 2)}
+    assert len(names) == 9 and offline.eval_metric_suffix("mode", 0) == ""  # the paper's: eval/success
+    assert offline.eval_metric_suffix("mode", 1) == "_replan1"
+    assert offline.eval_metric_suffix("sample", 2) == "_sampled_replan2"
 
 
 def test_a_sweep_names_one_run_dir_and_one_results_file_per_value():
@@ -213,9 +221,9 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert cli(["offline", "--method", "cql_opal", "--seeds", "0,1", "--c", "4", "--latent-dim", "2",
                 "--pretrain-updates", "10", "--pretrain-batch", "8", "--pretrain-hidden", "8",
                 "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common,
-                "--eval-policy", "prior_q", "--eval-candidates", "4", "--results-dir", res2]) == 0
+                "--eval-policy", "prior_q", "--eval-candidates", "4", "--eval-replan", "2", "--results-dir", res2]) == 0
     pq = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "cql_opal_z2.json")))
-    assert pq["eval_policy"] == "prior_q" and pq["config"]["eval_candidates"] == 4
+    assert pq["eval_policy"] == "prior_q" and pq["config"]["eval_candidates"] == 4 and pq["eval_replan"] == 2
     assert pq["updates_done"] == 20 and pq["curves"]["step"] == [20]
     assert all(0.0 <= x <= 1.0 for x in pq["final_success"]) and len(pq["final_success"]) == 2
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "cql_opal_z2.json"))) == out
