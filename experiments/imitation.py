@@ -222,6 +222,16 @@ class PrimitiveSettings:
     seed: int = 0
 
 
+def primitives_c(settings: PrimitiveSettings) -> int:
+    """The c of the primitives `get_primitives(settings)` returns, without loading or training
+    them: the saved set's, else the c pretraining would use."""
+    from opal_jax.primitives import Primitives
+
+    if os.path.exists(os.path.join(settings.path, "config.json")):
+        return int(Primitives.load_config(settings.path).c)
+    return int(settings.c)
+
+
 def get_primitives(settings: PrimitiveSettings, dataset_fn, progress: bool = True):
     """Load `settings.path`, or pre-train OPAL on `dataset_fn()` (one seed) and save it there."""
     from opal_jax.primitives import Primitives
@@ -648,6 +658,10 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                 written[m] = path
         if not methods:
             return written
+    if "bc_opal" in methods and cfg.replan_every:  # before the demos are collected (minutes for the ant)
+        c = primitives_c(cfg.primitive_settings(env_id))
+        if cfg.replan_every > c:
+            raise ConfigError(f"--replan-every {cfg.replan_every}: at most c = {c}, the primitives' window")
     integrator = cfg.physics(cfg.env)
     env = cached_env(spec.env_name, integrator=integrator)
     t_start = time.time()
@@ -703,8 +717,6 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         t0 = time.time()
         prim = get_primitives(cfg.primitive_settings(env_id), dataset, cfg.progress)
         c = prim.c
-        if cfg.replan_every > c:
-            raise ConfigError(f"--replan-every {cfg.replan_every}: at most c = {c}, the primitives' window")
         win = demo_windows(demo_ds, c)
         key = None if cfg.label == "mean" else jax.random.PRNGKey(cfg.demo_seed + 1)
         # prim is an argument, not a closed-over constant: XLA would constant-fold the encoder's

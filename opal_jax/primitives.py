@@ -51,18 +51,25 @@ class Primitives:
             f.write(serialization.to_bytes(jax.device_get(self.params)))
         return path
 
+    @staticmethod
+    def load_config(path: str) -> OPALConfig:
+        """The OPALConfig of the primitives saved at `path` (its config.json), without their weights."""
+        cfg_path = os.path.join(path, "config.json")
+        if not os.path.exists(cfg_path):
+            raise CheckpointError(f"{path} is not a saved Primitives directory: {cfg_path} is missing")
+        with open(cfg_path) as f:
+            meta = json.load(f)
+        if meta.get("format") != _FORMAT:
+            raise CheckpointError(f"{cfg_path}: unknown format {meta.get('format')!r}, expected {_FORMAT!r}")
+        return OPALConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()})
+
     @classmethod
     def load(cls, path: str) -> Primitives:
         cfg_path, params_path = os.path.join(path, "config.json"), os.path.join(path, "params.msgpack")
         for p in (cfg_path, params_path):
             if not os.path.exists(p):
                 raise CheckpointError(f"{path} is not a saved Primitives directory: {p} is missing")
-        with open(cfg_path) as f:
-            meta = json.load(f)
-        if meta.get("format") != _FORMAT:
-            raise CheckpointError(f"{cfg_path}: unknown format {meta.get('format')!r}, expected {_FORMAT!r}")
-        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()}
-        config = OPALConfig(**fields)
+        config = cls.load_config(path)
         template = jax.eval_shape(lambda: _opal.init_params(jax.random.key(0), config))
         with open(params_path, "rb") as f:
             raw = serialization.msgpack_restore(f.read())

@@ -108,6 +108,25 @@ def test_bad_config():
             imitation.ImitationConfig(**{flag: -1})
 
 
+def test_replan_every_above_c_fails_before_any_demo_is_collected(tmp_path, monkeypatch):
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.primitives import Primitives
+
+    cfg = OPALConfig(obs_dim=4, act_dim=2, c=3, latent_dim=2, hidden=8, gru_layers=1)
+    Primitives(params=init_params(jax.random.key(0), cfg), config=cfg).save(str(tmp_path / "prim"))
+    settings = imitation.PrimitiveSettings(path=str(tmp_path / "prim"), c=10)
+    assert imitation.primitives_c(settings) == 3  # the saved set's c, not the pretraining default
+    assert imitation.primitives_c(dataclasses.replace(settings, path=str(tmp_path / "none"))) == 10
+
+    def no_demos(*a, **k):
+        raise AssertionError("demos collected before the check")
+
+    monkeypatch.setattr(imitation, "collect_demos", no_demos)
+    with pytest.raises(ConfigError, match="at most c = 3"):
+        imitation.run(imitation.ImitationConfig(env="pointmaze-umaze", methods="bc_opal", primitives=str(tmp_path / "prim"),
+                                                replan_every=4, resume=False, progress=False))
+
+
 def test_task_policy_from_the_prior_starts_as_the_prior_and_fits_the_labels():
     from opal_jax.agents.opal import OPALConfig, init_params
     from opal_jax.primitives import Primitives, prior
