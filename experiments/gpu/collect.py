@@ -1,0 +1,143 @@
+"""File what device calls brought back, the way docs/RESULTS.md cites it (CPU, seconds):
+    python -m experiments.gpu.collect CALL_DIR [CALL_DIR ...] --log benchmarks/results/NAME.log \
+        [--header "card, date, calls"] [--results results] [--every 10000] [--force]
+CALL_DIR is a folder the `run` tool fetched ($OUT of offline_antmaze.sh / online_antmaze.sh:
+results.tgz, csv.tgz, online.tgz). Their tarballs are unpacked in the order given (a later
+call's files win, as the later call resumed the earlier), then:
+- runs/gpu/results/<env>/*            -> <results>/<env>/  (results files, curves, heatmaps);
+- runs/gpu/results_again/<env>/<tag>.*  (EVAL_AGAIN) -> <results>/<env>/eval_replan/<tag>_replan<K>.*,
+  eval_policy/<tag>_<policy>.*, or eval_seed<N>/<tag>.*, named by the setting the file records;
+- runs/gpu/<env>[-RK4]/<tag>/offline/<method>.csv (training CSVs of the collected tags)
+  -> <results>/<env>/<tag>_train_every10k.csv, thinned by `thin_csv` (every `--every` updates
+  and the last step);
+- runs/gpu/logs/*.log -> one log, `--header` first, each file under a `# --- <name>` line,
+  without the device image's 'Failed to import warp' lines.
+A destination that exists with other content is an error unless `--force`: a committed results
+file is never overwritten by a run that reused its tag. Prints one line per results file
+(tag, success mean +- std, steps reached, device)."""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import glob
+import json
+import os
+import shutil
+import tarfile
+import tempfile
+
+from opal_jax.train.logging import thin_csv
+
+_NOISE = ("Failed to import warp", "Failed to import mujoco_warp")
+
+
+class CollectError(ValueError):
+    """A call folder without tarballs, or a destination that would be overwritten."""
+
+
+def _unpack(call_dirs: list[str], into: str) -> None:
+    for d in call_dirs:
+        tars = sorted(glob.glob(os.path.join(d, "*.tgz")))
+        if not tars:
+            raise CollectError(f"{d}: no .tgz here (a folder the run tool fetched, e.g. /work/.device/<n>)")
+        for t in tars:
+            with tarfile.open(t) as tf:
+                tf.extractall(into, filter="data")
+
+
+def _again_name(path: str) -> str:
+    """The sub-folder and stem an EVAL_AGAIN results file is filed under, from what it records."""
+    r = json.load(open(path))
+    tag = r.get("tag") or os.path.basename(path)[:-len(".json")]
+    if int(r.get("eval_replan") or 0) > 0:
+        return os.path.join("eval_replan", f"{tag}_replan{int(r['eval_replan'])}")
+    if r.get("eval_policy") not in (None, "mode"):
+        return os.path.join("eval_policy", f"{tag}_{r['eval_policy']}")
+    seed = int((r.get("config") or {}).get("eval_seed") or 0)
+    return os.path.join(f"eval_seed{seed}" if seed else "eval_again", tag)
+
+
+def _differs(src: str, dst: str) -> bool:
+    return os.path.exists(dst) and not filecmp.cmp(src, dst, shallow=False)
+
+
+def _summary(path: str) -> str:
+    r = json.load(open(path))
+    mean, std = r.get("final_success_mean"), r.get("final_success_std")
+    steps = r.get("updates_done", r.get("iterations_done"))
+    where = f"{r.get('updates_done')} updates" if "updates_done" in r else f"{steps} loop steps"
+    score = f"{100 * mean:.1f} +- {100 * std:.1f} %" if mean is not None and std is not None else "no success"
+    return f"{r.get('tag') or os.path.basename(path)}: {score} at {where} ({r.get('device')})"
+
+
+def collect(call_dirs: list[str], log: str, header: str = "", results: str = "results", every: int = 10_000,
+            force: bool = False) -> dict:
+    """Files the calls' results under `results`, their logs into `log`; returns what was written
+    ('files') and a line per results file ('summary'). Nothing is written if a destination
+    would be overwritten (without `force`)."""
+    plan: list[tuple[str, str]] = []  # (source, destination), checked before anything is copied
+    summary: list[str] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        _unpack(call_dirs, os.path.join(tmp, "calls"))
+        gpu = os.path.join(tmp, "calls", "runs", "gpu")
+        tags: dict[str, str] = {}  # tag -> env of every collected results file
+        for src in sorted(glob.glob(os.path.join(gpu, "results", "*", "*"))):
+            env = os.path.basename(os.path.dirname(src))
+            plan.append((src, os.path.join(results, env, os.path.basename(src))))
+            if src.endswith(".json"):
+                summary.append(_summary(src))
+                tag = json.load(open(src)).get("tag")
+                if tag:
+                    tags[tag] = env
+        for src in sorted(glob.glob(os.path.join(gpu, "results_again", "*", "*.json"))):
+            env, stem, name = os.path.basename(os.path.dirname(src)), src[:-len(".json")], _again_name(src)
+            for ext in (".json", "_curve.png", "_heatmap.png"):
+                if os.path.exists(stem + ext):
+                    plan.append((stem + ext, os.path.join(results, env, name + ext)))
+            summary.append(f"{name} (again): " + _summary(src).split(": ", 1)[1])
+        for tag, env in sorted(tags.items()):  # offline runs' training CSVs (online runs have none)
+            csvs = [c for c in glob.glob(os.path.join(gpu, f"{env}*", tag, "offline", "*.csv"))
+                    if not c.endswith("_eval.csv")]
+            if len(csvs) == 1:
+                thinned = os.path.join(tmp, f"{tag}_thinned.csv")
+                thin_csv(csvs[0], thinned, every)
+                plan.append((thinned, os.path.join(results, env, f"{tag}_train_every{every // 1000}k.csv")))
+        logs = sorted(glob.glob(os.path.join(gpu, "logs", "*.log")))
+        if logs:
+            parts = [f"# {header}\n"] if header else []
+            for p in logs:
+                lines = [ln for ln in open(p, errors="replace") if not ln.startswith(_NOISE)]
+                parts.append(f"# --- {os.path.basename(p)}\n" + "".join(lines))
+            with open(os.path.join(tmp, "log"), "w") as f:
+                f.write("".join(parts))
+            plan.append((os.path.join(tmp, "log"), log))
+        clash = [dst for src, dst in plan if _differs(src, dst)]
+        if clash and not force:
+            raise CollectError(f"{', '.join(clash)} exist(s) with other content (a committed run with the same "
+                               "tag, or another log of that name); give the new run another tag, or --force")
+        for src, dst in plan:
+            os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
+            shutil.copyfile(src, dst)
+    return {"files": [dst for _, dst in plan], "summary": summary}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("call_dirs", nargs="+", help="folders the run tool fetched, earliest call first")
+    ap.add_argument("--log", required=True, help="where the calls' logs go (benchmarks/results/<date>_<card>_<what>.log)")
+    ap.add_argument("--header", default="", help="the log's first line: card, date, calls")
+    ap.add_argument("--results", default="results", help="the results tree (default: results)")
+    ap.add_argument("--every", type=int, default=10_000, help="training-CSV rows kept every this many updates")
+    ap.add_argument("--force", action="store_true", help="overwrite destinations with other content")
+    a = ap.parse_args(argv)
+    try:
+        out = collect(a.call_dirs, a.log, a.header, a.results, a.every, a.force)
+    except CollectError as e:
+        raise SystemExit(f"collect: {e}") from None
+    print("\n".join(out["summary"]))
+    print(f"wrote {len(out['files'])} files")
+
+
+if __name__ == "__main__":
+    main()
