@@ -46,10 +46,9 @@ def _unpack(call_dirs: list[str], into: str) -> None:
                 tf.extractall(into, filter="data")
 
 
-def _again_name(path: str) -> str:
-    """The sub-folder and stem an EVAL_AGAIN results file is filed under, from what it records."""
-    r = json.load(open(path))
-    tag = r.get("tag") or os.path.basename(path)[:-len(".json")]
+def _again_name(r: dict, tag: str) -> str:
+    """The sub-folder and stem an EVAL_AGAIN results file `r` of `tag` is filed under, from the
+    setting it records."""
     if int(r.get("eval_replan") or 0) > 0:
         return os.path.join("eval_replan", f"{tag}_replan{int(r['eval_replan'])}")
     if r.get("eval_policy") not in (None, "mode"):
@@ -62,13 +61,12 @@ def _differs(src: str, dst: str) -> bool:
     return os.path.exists(dst) and not filecmp.cmp(src, dst, shallow=False)
 
 
-def _summary(path: str) -> str:
-    r = json.load(open(path))
+def _summary(r: dict, name: str) -> str:
+    """'name: mean +- std % at N updates (device)', or '... loop steps' for an online run."""
     mean, std = r.get("final_success_mean"), r.get("final_success_std")
-    steps = r.get("updates_done", r.get("iterations_done"))
-    where = f"{r.get('updates_done')} updates" if "updates_done" in r else f"{steps} loop steps"
+    where = f"{r['updates_done']} updates" if "updates_done" in r else f"{r.get('iterations_done')} loop steps"
     score = f"{100 * mean:.1f} +- {100 * std:.1f} %" if mean is not None and std is not None else "no success"
-    return f"{r.get('tag') or os.path.basename(path)}: {score} at {where} ({r.get('device')})"
+    return f"{name}: {score} at {where} ({r.get('device')})"
 
 
 def collect(call_dirs: list[str], log: str, header: str = "", results: str = "results", every: int = 10_000,
@@ -81,28 +79,33 @@ def collect(call_dirs: list[str], log: str, header: str = "", results: str = "re
     with tempfile.TemporaryDirectory() as tmp:
         _unpack(call_dirs, os.path.join(tmp, "calls"))
         gpu = os.path.join(tmp, "calls", "runs", "gpu")
-        tags: dict[str, str] = {}  # tag -> env of every collected results file
+        tags: dict[str, str] = {}  # tag -> env of every collected offline results file
         for src in sorted(glob.glob(os.path.join(gpu, "results", "*", "*"))):
             env = os.path.basename(os.path.dirname(src))
             plan.append((src, os.path.join(results, env, os.path.basename(src))))
             if src.endswith(".json"):
-                summary.append(_summary(src))
-                tag = json.load(open(src)).get("tag")
-                if tag:
+                r = json.load(open(src))
+                tag = r.get("tag") or os.path.basename(src)[:-len(".json")]
+                summary.append(_summary(r, tag))
+                if "updates_done" in r:  # an offline run: its training CSV is filed below
                     tags[tag] = env
         for src in sorted(glob.glob(os.path.join(gpu, "results_again", "*", "*.json"))):
-            env, stem, name = os.path.basename(os.path.dirname(src)), src[:-len(".json")], _again_name(src)
+            env, stem, r = os.path.basename(os.path.dirname(src)), src[:-len(".json")], json.load(open(src))
+            name = _again_name(r, r.get("tag") or os.path.basename(stem))
             for ext in (".json", "_curve.png", "_heatmap.png"):
                 if os.path.exists(stem + ext):
                     plan.append((stem + ext, os.path.join(results, env, name + ext)))
-            summary.append(f"{name} (again): " + _summary(src).split(": ", 1)[1])
-        for tag, env in sorted(tags.items()):  # offline runs' training CSVs (online runs have none)
+            summary.append(_summary(r, f"{name} (again)"))
+        every_name = f"every{every // 1000}k" if every % 1000 == 0 else f"every{every}"
+        for tag, env in sorted(tags.items()):
             csvs = [c for c in glob.glob(os.path.join(gpu, f"{env}*", tag, "offline", "*.csv"))
                     if not c.endswith("_eval.csv")]
-            if len(csvs) == 1:
-                thinned = os.path.join(tmp, f"{tag}_thinned.csv")
-                thin_csv(csvs[0], thinned, every)
-                plan.append((thinned, os.path.join(results, env, f"{tag}_train_every{every // 1000}k.csv")))
+            if len(csvs) != 1:  # none came back, or a sweep's several: filed by hand
+                summary.append(f"{tag}: {len(csvs)} training CSVs came back, none filed")
+                continue
+            thinned = os.path.join(tmp, f"{tag}_thinned.csv")
+            thin_csv(csvs[0], thinned, every)
+            plan.append((thinned, os.path.join(results, env, f"{tag}_train_{every_name}.csv")))
         logs = sorted(glob.glob(os.path.join(gpu, "logs", "*.log")))
         if logs:
             parts = [f"# {header}\n"] if header else []
@@ -133,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     try:
         out = collect(a.call_dirs, a.log, a.header, a.results, a.every, a.force)
-    except CollectError as e:
+    except ValueError as e:  # CollectError, or thin_csv's on --every < 1 or an empty CSV
         raise SystemExit(f"collect: {e}") from None
     print("\n".join(out["summary"]))
     print(f"wrote {len(out['files'])} files")

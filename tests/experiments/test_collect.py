@@ -87,8 +87,9 @@ def test_a_committed_file_is_not_overwritten(tmp_path):
         collect([call], str(tmp_path / "x.log"), results=str(res))
     assert json.load(open(res / ENV / "arm.json"))["updates_done"] == 999_000
     assert not os.path.exists(res / ENV / "new.json")  # nothing written before the check
-    collect([call], str(tmp_path / "x.log"), results=str(res), force=True)
+    out = collect([call], str(tmp_path / "x.log"), results=str(res), force=True)
     assert json.load(open(res / ENV / "arm.json"))["updates_done"] == 10_000
+    assert "new: 0 training CSVs came back, none filed" in out["summary"]  # said, not skipped silently
 
 
 @pytest.mark.parametrize("extra, name", [
