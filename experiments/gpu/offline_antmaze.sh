@@ -31,6 +31,8 @@
 # EVAL_AGAIN="FLAGS" (e.g. "--eval-policy sample"): after the plan, each item's latest checkpoint is
 # evaluated again with those `offline` flags, into runs/gpu/results_again (nothing is trained;
 # ~1 min an item, mostly loading, relabelling and compiling): keep time for it out of CALL_BUDGET.
+# A PLAN item METHOD:0 trains nothing in this call; it is there for EVAL_AGAIN, which evaluates its
+# latest checkpoint (saves the ~40 s of loading and compiling that a short resume would cost).
 # A PLAN item METHOD:rest gets what is left of CALL_BUDGET (seconds, counted from the call's
 # start, data and pretraining included, less 70 s of margin): so one call can generate data,
 # pretrain and train for as long as the call allows, e.g. with `timeout 588` around it,
@@ -52,6 +54,8 @@ for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before a
     || { echo "offline_antmaze.sh: '$mt': give seconds, or 'rest' with CALL_BUDGET=<seconds of the call> set"; exit 2; }
   i=$((i + 1)); [ "$t" != rest ] || [ "$i" = "$n" ] \
     || { echo "offline_antmaze.sh: '$mt': only the last item may take 'rest' (what it leaves is nothing)"; exit 2; }
+  [ "$t" != 0 ] || [ -n "${EVAL_AGAIN:-}" ] \
+    || { echo "offline_antmaze.sh: '$mt': 0 s trains nothing; it is for EVAL_AGAIN, which is not set"; exit 2; }
   [ -z "${INTEGRATOR:-}" ] || [ "${m#*=}" != "$m" ] \
     || { echo "offline_antmaze.sh: with INTEGRATOR=$INTEGRATOR give every item a tag (e.g. cql_opal_rk4=cql_opal:300): '$m' would share its results file with the Euler runs"; exit 2; }
 done
@@ -93,6 +97,7 @@ for mt in $PLAN; do
     t=$(( CALL_BUDGET - $(since) - 70 ))
     [ "$t" -ge 60 ] || { echo "[$(since) s] $tag: only $t s left of CALL_BUDGET=$CALL_BUDGET; not started"; continue; }
   fi
+  [ "$t" != 0 ] || { echo "[$(since) s] $tag: 0 s, not trained in this call (EVAL_AGAIN only)"; continue; }
   case $m in bc) N=100000;; *) N=1000000;; esac
   echo "[$(since) s] $tag: offline --method $m $X (limit $t s)"
   timeout $(( t + 60 )) python3 -m opal_jax offline "${OFFLINE[@]}" --num-updates $N --eval-every ${EVAL_EVERY:-50000} \

@@ -58,6 +58,7 @@ def run_plan(tmp_path, plan: str, script: str = "offline_antmaze.sh", args: tupl
     ("a=cql:rest a=cql:rest", {"CALL_BUDGET": "588"}, "only the last item may take 'rest'"),
     ("cql:60", {"INTEGRATOR": "RK4"}, "give every item a tag"),
     ("cql_opal:60", {"PRETRAIN": "100:1000", "PRIMITIVES": "/tmp"}, "set PRETRAIN or PRIMITIVES, not both"),
+    ("a=cql:0 b=iql:60", {}, "0 s trains nothing; it is for EVAL_AGAIN"),
 ])
 def test_bad_plans_exit_2_before_setup(tmp_path, plan, env, message):
     proc = run_plan(tmp_path, plan, **env)
@@ -228,6 +229,21 @@ def test_plan_loop_builds_each_items_flags_and_eval_again_reevaluates(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert not [c for c in calls if c[2:3] in (["data"], ["pretrain"])]
     assert len(_offline_calls(calls)) == 1
+
+
+def test_a_zero_second_item_is_only_evaluated_again(tmp_path):
+    """METHOD:0 trains nothing in the call: EVAL_AGAIN evaluates the step its earlier call saved,
+    and the other items train as usual."""
+    proc, calls = run_recorded(tmp_path, "a=cql:60")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc, calls = run_recorded(tmp_path, "a=cql:0 b=iql:60", EVAL_AGAIN="--eval-replan 1")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "a: 0 s, not trained in this call (EVAL_AGAIN only)" in proc.stdout
+    trained = [c for c in _offline_calls(calls) if "--time-limit" in c]
+    again = [c for c in _offline_calls(calls) if "--time-limit" not in c]
+    assert [_value(c, "--tag") for c in trained] == ["b"]
+    assert [_value(c, "--tag") for c in again] == ["a", "b"]
+    assert _value(again[0], "--num-updates") == "1234" and _value(again[0], "--eval-replan") == "1"
 
 
 def test_pretrain_args_reach_pretrain_and_pretrain_name_keeps_its_own_run(tmp_path):
