@@ -7,6 +7,8 @@ call's files win, as the later call resumed the earlier), then:
 - runs/gpu/results/<env>/*            -> <results>/<env>/  (results files, curves, heatmaps);
 - runs/gpu/results_again/<env>/<tag>.*  (EVAL_AGAIN) -> <results>/<env>/eval_replan/<tag>_replan<K>.*,
   eval_policy/<tag>_<policy>.*, or eval_seed<N>/<tag>.*, named by the setting the file records;
+  where an earlier call re-evaluated the same tag at another step (a later call overwrote it on
+  the device), the earlier file is kept too, its name ending in _<updates>k (e.g. _110k);
 - runs/gpu/<env>[-RK4]/<tag>/offline/<method>.csv (training CSVs of the collected tags)
   -> <results>/<env>/<tag>_train_every10k.csv, thinned by `thin_csv` (every `--every` updates
   and the last step);
@@ -36,14 +38,45 @@ class CollectError(ValueError):
     """A call folder without tarballs, or a destination that would be overwritten."""
 
 
-def _unpack(call_dirs: list[str], into: str) -> None:
-    for d in call_dirs:
+def _unpack(call_dirs: list[str], into: str) -> list[str]:
+    """Every call's tarballs into `into`/merged, in order (a later call's files win), and each
+    call's own into `into`/<i>; returns those per-call folders."""
+    each = []
+    for i, d in enumerate(call_dirs):
         tars = sorted(glob.glob(os.path.join(d, "*.tgz")))
         if not tars:
             raise CollectError(f"{d}: no .tgz here (a folder the run tool fetched, e.g. /work/.device/<n>)")
+        each.append(os.path.join(into, str(i)))
         for t in tars:
-            with tarfile.open(t) as tf:
-                tf.extractall(into, filter="data")
+            for dest in (os.path.join(into, "merged"), each[-1]):
+                with tarfile.open(t) as tf:
+                    tf.extractall(dest, filter="data")
+    return each
+
+
+def _step_name(updates: int) -> str:
+    return f"{updates // 1000}k" if updates % 1000 == 0 else str(updates)
+
+
+def _again_files(per_call: list[str]) -> list[tuple[str, dict, str, str]]:
+    """(env, results dict, stem, name) of each EVAL_AGAIN file to file, name being the sub-folder/stem it goes
+    under: the last call's file of each name, and an earlier call's at another step as
+    <name>_<updates>k."""
+    latest: dict[tuple[str, str], tuple[str, dict]] = {}  # (env, name) -> (stem, r), later calls win
+    earlier: dict[tuple[str, str, int], tuple[str, dict]] = {}
+    for d in per_call:
+        for src in sorted(glob.glob(os.path.join(d, "runs", "gpu", "results_again", "*", "*.json"))):
+            env, stem, r = os.path.basename(os.path.dirname(src)), src[:-len(".json")], json.load(open(src))
+            key = (env, _again_name(r, r.get("tag") or os.path.basename(stem)))
+            if key in latest:
+                prev_stem, prev = latest[key]
+                earlier[(*key, prev.get("updates_done"))] = (prev_stem, prev)
+            latest[key] = (stem, r)
+    out = [(env, r, stem, name) for (env, name), (stem, r) in latest.items()]
+    for (env, name, updates), (stem, r) in earlier.items():
+        if updates is not None and updates != latest[(env, name)][1].get("updates_done"):
+            out.append((env, r, stem, f"{name}_{_step_name(int(updates))}"))
+    return sorted(out, key=lambda x: (x[0], x[3]))
 
 
 def _again_name(r: dict, tag: str) -> str:
@@ -77,8 +110,8 @@ def collect(call_dirs: list[str], log: str, header: str = "", results: str = "re
     plan: list[tuple[str, str]] = []  # (source, destination), checked before anything is copied
     summary: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
-        _unpack(call_dirs, os.path.join(tmp, "calls"))
-        gpu = os.path.join(tmp, "calls", "runs", "gpu")
+        per_call = _unpack(call_dirs, os.path.join(tmp, "calls"))
+        gpu = os.path.join(tmp, "calls", "merged", "runs", "gpu")
         tags: dict[str, str] = {}  # tag -> env of every collected offline results file
         for src in sorted(glob.glob(os.path.join(gpu, "results", "*", "*"))):
             env = os.path.basename(os.path.dirname(src))
@@ -89,9 +122,7 @@ def collect(call_dirs: list[str], log: str, header: str = "", results: str = "re
                 summary.append(_summary(r, tag))
                 if "updates_done" in r:  # an offline run: its training CSV is filed below
                     tags[tag] = env
-        for src in sorted(glob.glob(os.path.join(gpu, "results_again", "*", "*.json"))):
-            env, stem, r = os.path.basename(os.path.dirname(src)), src[:-len(".json")], json.load(open(src))
-            name = _again_name(r, r.get("tag") or os.path.basename(stem))
+        for env, r, stem, name in _again_files(per_call):
             for ext in (".json", "_curve.png", "_heatmap.png"):
                 if os.path.exists(stem + ext):
                     plan.append((stem + ext, os.path.join(results, env, name + ext)))

@@ -77,6 +77,30 @@ def test_two_calls_are_filed_as_results_cites_them(tmp_path):
     collect([first, second], str(log), header="H100, test", results=str(res))
 
 
+def test_an_earlier_calls_again_file_at_another_step_is_kept_by_its_step(tmp_path):
+    """Two calls re-evaluated one tag, at 110k and at 200k: the device kept only the second, but
+    the first call's tarball has the first, so it is filed as <name>_110k beside <name>. The same
+    step evaluated twice keeps the later file only."""
+    first = _call(tmp_path, "c1", {
+        f"results_again/{ENV}/arm.json": _result("arm", [0.5, 0.6], 110_000, eval_replan=1),
+        f"results_again/{ENV}/arm_heatmap.png": "png 110k",
+        f"results_again/{ENV}/flat.json": _result("flat", [0.1], 50_000, eval_policy="sample")})
+    second = _call(tmp_path, "c2", {
+        f"results_again/{ENV}/arm.json": _result("arm", [0.8, 0.8], 200_000, eval_replan=1),
+        f"results_again/{ENV}/arm_heatmap.png": "png 200k",
+        f"results_again/{ENV}/flat.json": _result("flat", [0.2], 50_000, eval_policy="sample")})
+    res = tmp_path / "results"
+    out = collect([first, second], str(tmp_path / "x.log"), results=str(res))
+    rep = res / ENV / "eval_replan"
+    assert json.load(open(rep / "arm_replan1.json"))["updates_done"] == 200_000
+    assert json.load(open(rep / "arm_replan1_110k.json"))["updates_done"] == 110_000
+    assert (rep / "arm_replan1_110k_heatmap.png").read_text() == "png 110k"
+    assert (rep / "arm_replan1_heatmap.png").read_text() == "png 200k"
+    assert json.load(open(res / ENV / "eval_policy" / "flat_sample.json"))["final_success"] == [0.2]
+    assert sorted(os.listdir(res / ENV / "eval_policy")) == ["flat_sample.json"]
+    assert "eval_replan/arm_replan1_110k (again): 55.0 +- 5.0 % at 110000 updates (gpu:test)" in out["summary"]
+
+
 def test_a_committed_file_is_not_overwritten(tmp_path):
     call = _call(tmp_path, "c1", {f"results/{ENV}/arm.json": _result("arm", [0.5], 10_000),
                                   f"results/{ENV}/new.json": _result("new", [0.0], 10_000)})
