@@ -21,6 +21,12 @@ def test_every_flag_of_the_argparse_commands_has_a_docstring(config):
      "primitives check: CheckpointError: {tmp} is not a saved Primitives directory"),
     (["primitives", "check", "--primitives", "{tmp}", "--dataset", "{tmp}/nope.hdf5", "--env", "pointmaze-umaze",
       "--oracle-noise", "0.3"], "primitives check: ConfigError: --oracle-noise 0.3 noises the oracle's z: give --oracle-episodes"),
+    (["primitives", "check", "--primitives", "{tmp}", "--env", "pointmaze-umaze"],
+     "primitives check: ConfigError: --num-windows 1024 replays the data: give --dataset FILE"),
+    (["primitives", "check", "--primitives", "{tmp}", "--env", "pointmaze-umaze", "--num-windows", "0",
+      "--replay-episodes", "2"], "primitives check: ConfigError: --replay-episodes replays the data: give --dataset FILE"),
+    (["primitives", "check", "--primitives", "{tmp}", "--env", "pointmaze-umaze", "--num-windows", "0"],
+     "primitives check: ConfigError: --num-windows 0 and no --prior-episodes"),
 ])
 def test_bad_input_is_one_line_on_stderr_and_exit_code_2(tmp_path, capsys, argv, expected):
     from opal_jax.cli import main

@@ -43,7 +43,8 @@ fits the state: if the oracle succeeds and stays upright where the task policy d
 choice of z, not the primitive policy, is what fails.
 
 `python -m opal_jax primitives check --primitives DIR --dataset FILE --env NAME` prints the
-summary (medians and means) and writes it as JSON with `--out`.
+summary (medians and means) and writes it as JSON with `--out`. With `--num-windows 0` only the
+whole-episode checks run (prior, oracle), and they need no `--dataset`.
 """
 
 from __future__ import annotations
@@ -334,10 +335,14 @@ def check(prim: P.Primitives, dataset, env, num_windows: int = 1024,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m opal_jax primitives check", description=__doc__.split("\n")[0])
     parser.add_argument("--primitives", required=True, help="saved Primitives directory")
-    parser.add_argument("--dataset", required=True, help="dataset with infos/qpos and infos/qvel")
+    parser.add_argument("--dataset", default=None,
+                        help="dataset with infos/qpos and infos/qvel, for the windows and --replay-episodes "
+                             "(not needed with --num-windows 0: the whole-episode checks start at the env's reset)")
     parser.add_argument("--env", required=True, help="environment name, e.g. antmaze-medium")
+    parser.add_argument("--integrator", default=None,
+                        help="the ant's physics (Euler or RK4) when no --dataset records it (default: Euler)")
     parser.add_argument("--num-windows", type=int, default=1024,
-                        help="held-out windows replayed, evenly spaced (default: %(default)s)")
+                        help="held-out windows replayed, evenly spaced; 0: none (default: %(default)s)")
     parser.add_argument("--val-fraction", type=float, default=PretrainConfig.val_fraction,
                         help="pretraining's held-out fraction")
     parser.add_argument("--split-seed", type=int, default=PretrainConfig.split_seed, help="pretraining's split seed")
@@ -354,8 +359,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="standard deviation of Gaussian noise added to each oracle z (default: %(default)s)")
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.num_windows < 1:
-        raise ConfigError(f"--num-windows {args.num_windows} must be >= 1")
+    if args.num_windows < 0:
+        raise ConfigError(f"--num-windows {args.num_windows} must be >= 0")
     if args.prior_episodes < 0:
         raise ConfigError(f"--prior-episodes {args.prior_episodes} must be >= 0")
     if args.replay_episodes < 0:
@@ -364,15 +369,22 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--oracle-episodes {args.oracle_episodes} must be >= 0")
     if args.oracle_noise and not args.oracle_episodes:
         raise ConfigError(f"--oracle-noise {args.oracle_noise:g} noises the oracle's z: give --oracle-episodes N too")
+    if not (args.num_windows or args.replay_episodes or args.prior_episodes or args.oracle_episodes):
+        raise ConfigError("--num-windows 0 and no --prior-episodes, --replay-episodes or --oracle-episodes: "
+                          "nothing to check")
+    if args.dataset is None and (args.num_windows or args.replay_episodes):
+        what = "--replay-episodes" if not args.num_windows else f"--num-windows {args.num_windows}"
+        raise ConfigError(f"{what} replays the data: give --dataset FILE (or --num-windows 0 and only "
+                          "--prior-episodes / --oracle-episodes)")
     from opal_jax.data.loaders import load_dataset
     from opal_jax.envs.registry import integrator_label, make_controller, make_env, resolve_integrator
 
     prim = P.Primitives.load(args.primitives)
     # the physics the dataset was collected with: the re-plays compare with its recorded states
-    integrator = resolve_integrator(args.env, None, args.dataset)
+    integrator = resolve_integrator(args.env, args.integrator, args.dataset)
     env = make_env(args.env, terminate_on_success=False, integrator=integrator)
-    dataset = load_dataset(args.dataset)
-    summary = check(prim, dataset, env, args.num_windows, args.val_fraction, args.split_seed)
+    dataset = load_dataset(args.dataset) if args.dataset else None
+    summary = check(prim, dataset, env, args.num_windows, args.val_fraction, args.split_seed) if args.num_windows else {}
     if args.replay_episodes:
         summary.update(replay_episodes(prim, env, dataset, args.replay_episodes, args.replay_steps,
                                        args.val_fraction, args.split_seed))
@@ -381,7 +393,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.oracle_episodes:
         summary.update(oracle_episodes(prim, make_env(args.env, integrator=integrator), *make_controller(args.env),
                                        args.oracle_episodes, z_noise=args.oracle_noise))
-    summary.update(primitives=os.path.abspath(args.primitives), dataset=os.path.abspath(args.dataset), env=args.env,
+    summary.update(primitives=os.path.abspath(args.primitives),
+                   dataset=os.path.abspath(args.dataset) if args.dataset else None, env=args.env,
                    integrator=integrator_label(args.env, integrator))
     report_json(summary, args.out)
     return 0

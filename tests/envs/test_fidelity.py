@@ -122,6 +122,22 @@ def test_prior_episodes_report_rates_and_flips(setup):
 
 
 
+def test_check_cli_runs_episode_checks_without_a_dataset(setup, tmp_path):
+    """`primitives check --num-windows 0 --prior-episodes N` needs no dataset: the episodes start at
+    the env's reset, and the summary says no dataset was read."""
+    import json
+
+    _, prim, _, _, _ = setup
+    prim.save(str(tmp_path / "prim"))
+    out = tmp_path / "check.json"
+    assert fidelity.main(["--primitives", str(tmp_path / "prim"), "--env", "pointmaze-umaze", "--num-windows", "0",
+                          "--prior-episodes", "2", "--out", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["prior_episodes"] == 2 and summary["dataset"] is None
+    assert "num_windows" not in summary  # no window was replayed
+    assert 0.0 <= summary["prior_mean_success"] <= 1.0
+
+
 def test_oracle_episodes_known_answers():
     """c = 1 with z = the planned action and a decoder that plays z: the oracle is the controller,
     so both report the same rates; a decoder that ignores z (the ball stays put) never succeeds;
