@@ -39,8 +39,8 @@ class CollectError(ValueError):
 
 
 def _unpack(call_dirs: list[str], into: str) -> list[str]:
-    """Every call's tarballs into `into`/merged, in order (a later call's files win), and each
-    call's own into `into`/<i>; returns those per-call folders."""
+    """Each call's tarballs into `into`/<i> (each extracted once), then those folders copied in
+    order into `into`/merged, so a later call's files win; returns the per-call folders."""
     each = []
     for i, d in enumerate(call_dirs):
         tars = sorted(glob.glob(os.path.join(d, "*.tgz")))
@@ -48,9 +48,10 @@ def _unpack(call_dirs: list[str], into: str) -> list[str]:
             raise CollectError(f"{d}: no .tgz here (a folder the run tool fetched, e.g. /work/.device/<n>)")
         each.append(os.path.join(into, str(i)))
         for t in tars:
-            for dest in (os.path.join(into, "merged"), each[-1]):
-                with tarfile.open(t) as tf:
-                    tf.extractall(dest, filter="data")
+            with tarfile.open(t) as tf:
+                tf.extractall(each[-1], filter="data")
+    for d in each:
+        shutil.copytree(d, os.path.join(into, "merged"), dirs_exist_ok=True)
     return each
 
 
