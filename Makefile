@@ -29,7 +29,7 @@ TEST_WORKERS ?= 2
 # Training runs keep -O2.
 TEST_XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false --xla_backend_optimization_level=1
 
-.PHONY: help install demo test lint data expert pretrain offline table imitation online bench clean clean-runs
+.PHONY: help install demo test lint data expert pretrain offline table curves imitation online bench clean clean-runs
 
 help:
 	@echo "make demo      full CPU pipeline on the built-in default (pointmaze umaze)"
@@ -37,6 +37,7 @@ help:
 	@echo "make data ENV=pointmaze-medium-diverse N=100000"
 	@echo "make pretrain DATASET=data/x.hdf5 ARGS='--num-updates 2000'"
 	@echo "make offline ENV=... METHOD=cql_opal|cql|iql|bc|cql_opal_c1 SEEDS=0,1,2,3"
+	@echo "make curves ARGS='results/<env>/a.json results/<env>/b.json --out cmp.png'"
 	@echo "make table | make imitation | make online | make expert | make bench | make lint"
 	@echo "make install (the .venv every target creates when missing)"
 	@echo "make clean     .venv and caches (keeps runs/: checkpoints, logs) | make clean-runs  deletes runs/"
@@ -73,6 +74,9 @@ offline: $(STAMP)
 
 table: $(STAMP)
 	$(RUN) table $(ARGS)
+
+curves: $(STAMP)
+	$(RUN) curves $(ARGS)
 
 imitation: $(STAMP)
 	$(RUN) imitation --env $(ENV) --num-demos $(N_DEMOS) --seeds $(SEEDS) $(if $(N),--num-transitions $(N)) $(ARGS)

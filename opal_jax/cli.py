@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "primitives check": ("opal_jax.envs.fidelity", "closed-loop fidelity of saved primitives on held-out windows"),
     "offline": ("experiments.offline", "offline RL: cql_opal | cql | iql | bc | cql_opal_c1"),
     "table": ("experiments.table", "collect results/*/*.json into the paper's table"),
+    "curves": ("experiments.curves", "several results files' success curves on one plot"),
     "imitation": ("experiments.imitation", "few-shot imitation: BC+OPAL vs BC"),
     "online": ("experiments.online", "online RL on primitives: SAC+OPAL vs SAC"),
     "demo": ("experiments.demo", "the full CPU pipeline on the built-in default"),

@@ -1,0 +1,139 @@
+"""`python -m opal_jax curves FILE [FILE ...] --out PNG`: the success curves of several results
+files on one plot, e.g. CQL+OPAL against flat CQL trained on one draw of the data.
+
+Each file is one line: the mean over its seeds against its own evaluation points, with +- std
+shaded and each seed drawn thin, so runs that stopped at different budgets still share the
+axes. The x axis is environment steps when every file has them (online RL: `env_steps`) and
+updates otherwise (offline RL, imitation: `step`); files of the two kinds do not mix. The label
+of a line is the file's tag, or `--labels` in file order. Prints one line per file (label, the
+last point's mean +- std, its step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from opal_jax.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Curve:
+    label: str
+    x: np.ndarray  # (T,) updates or environment steps
+    success: np.ndarray  # (S, T) success rate in [0, 1] per seed
+    x_key: str  # "step" or "env_steps"
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.success.mean(0)
+
+    @property
+    def std(self) -> np.ndarray:
+        return self.success.std(0)  # over seeds, as the results files' final_success_std
+
+
+def load_curve(path: str, label: str | None = None, x_key: str | None = None) -> Curve:
+    """One results file's curve; `x_key` forces the x axis ("step" or "env_steps")."""
+    try:
+        with open(path) as f:
+            r = json.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such results file") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}: not a JSON results file ({e})") from None
+    curves = r.get("curves") if isinstance(r, dict) else None
+    if not isinstance(curves, dict) or "success" not in curves:
+        raise ConfigError(f"{path}: no 'curves' with 'success' (a results file of offline, imitation or online)")
+    key = x_key or ("env_steps" if "env_steps" in curves else "step")
+    if key not in curves:
+        raise ConfigError(f"{path}: its curves have no '{key}'")
+    x = np.asarray(curves[key], float)
+    try:
+        success = np.asarray(curves["success"], float)
+    except ValueError:
+        raise ConfigError(f"{path}: 'success' rows differ in length (one row per seed, one value per point)") from None
+    if success.ndim == 1:
+        success = success[None]
+    if x.ndim != 1 or x.size == 0:
+        raise ConfigError(f"{path}: '{key}' must be a non-empty list of numbers, got shape {x.shape}")
+    if success.ndim != 2 or success.shape[1] != x.size:
+        raise ConfigError(f"{path}: 'success' has shape {success.shape}; expected (seeds, {x.size}), "
+                          f"one value per point of '{key}'")
+    bad = np.argwhere(~np.isfinite(success))
+    if bad.size:
+        s, t = bad[0]
+        raise ConfigError(f"{path}: 'success' is not finite at seed row {s}, point {t} ({key} {x[t]:g})")
+    if not np.isfinite(x).all() or np.any(np.diff(x) <= 0):
+        raise ConfigError(f"{path}: '{key}' must increase strictly")
+    name = label or r.get("tag") or os.path.splitext(os.path.basename(path))[0]
+    return Curve(str(name), x, success, key)
+
+
+def load_curves(paths: list[str], labels: list[str] | None = None) -> list[Curve]:
+    if not paths:
+        raise ConfigError("give at least one results file")
+    if labels is not None and len(labels) != len(paths):
+        raise ConfigError(f"--labels has {len(labels)} names for {len(paths)} files")
+    curves = [load_curve(p, None if labels is None else labels[i]) for i, p in enumerate(paths)]
+    if len({c.x_key for c in curves}) > 1:
+        online = [p for p, c in zip(paths, curves, strict=True) if c.x_key == "env_steps"]
+        raise ConfigError(f"the files mix environment steps (online RL: {', '.join(online)}) with "
+                          "updates: plot them apart")
+    return curves
+
+
+def plot(curves: list[Curve], path: str, title: str = "") -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, c in enumerate(curves):
+        color, y = f"C{i % 10}", 100 * c.success
+        for row in y:
+            ax.plot(c.x, row, lw=0.6, alpha=0.35, color=color)
+        m, s = 100 * c.mean, 100 * c.std
+        ax.plot(c.x, m, color=color, lw=2, marker="o", ms=3,
+                label=f"{c.label} ({y.shape[0]} seeds; {m[-1]:.1f} % at {EngFormatter(sep='')(c.x[-1])})")
+        if c.x.size == 1:  # one evaluation (e.g. an EVAL_AGAIN file): a bar, as a band needs two points
+            ax.errorbar(c.x, m, yerr=s, color=color, capsize=3, lw=1.2)
+        else:
+            ax.fill_between(c.x, m - s, m + s, color=color, alpha=0.18)
+    ax.set_xlabel("environment steps" if curves[0].x_key == "env_steps" else "updates")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m opal_jax curves", description=__doc__.split("\n\n")[0])
+    ap.add_argument("files", nargs="+", help="results files (results/<env>/<tag>.json)")
+    ap.add_argument("--out", required=True, help="the PNG to write")
+    ap.add_argument("--labels", default=None, help="comma-separated line labels, in file order (default: each file's tag)")
+    ap.add_argument("--title", default="", help="plot title")
+    a = ap.parse_args(argv)
+    if not a.out.lower().endswith(".png"):
+        raise ConfigError(f"--out {a.out}: give a .png path")
+    curves = load_curves(a.files, None if a.labels is None else [s.strip() for s in a.labels.split(",")])
+    for c in curves:
+        unit = "environment steps" if c.x_key == "env_steps" else "updates"
+        print(f"{c.label}: {100 * c.mean[-1]:.1f} +- {100 * c.std[-1]:.1f} % at {c.x[-1]:.0f} {unit} "
+              f"({c.success.shape[0]} seeds)")
+    print(f"wrote {plot(curves, a.out, a.title)}")
+    return 0
