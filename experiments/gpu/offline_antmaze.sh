@@ -31,6 +31,7 @@
 # EVAL_AGAIN="FLAGS" (e.g. "--eval-policy sample"): after the plan, each item's latest checkpoint is
 # evaluated again with those `offline` flags, into runs/gpu/results_again (nothing is trained;
 # ~1 min an item, mostly loading, relabelling and compiling): keep time for it out of CALL_BUDGET.
+# With --eval-replan in it, only the latent methods (cql_opal, cql_opal_c1) are evaluated again.
 # A PLAN item METHOD:0 trains nothing in this call; it is there for EVAL_AGAIN, which evaluates its
 # latest checkpoint (saves the ~40 s of loading and compiling that a short resume would cost).
 # A PLAN item METHOD:rest gets what is left of CALL_BUDGET (seconds, counted from the call's
@@ -52,6 +53,7 @@ for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before a
     || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
   t=${mt##*:}; [[ $t =~ ^[0-9]+$ ]] || { [ "$t" = rest ] && [[ ${CALL_BUDGET:-} =~ ^[0-9]+$ ]]; } \
     || { echo "offline_antmaze.sh: '$mt': give seconds, or 'rest' with CALL_BUDGET=<seconds of the call> set"; exit 2; }
+  [ "$t" = rest ] || t=$((10#$t))  # seconds as a number: 00 and 060 are 0 and 60
   i=$((i + 1)); [ "$t" != rest ] || [ "$i" = "$n" ] \
     || { echo "offline_antmaze.sh: '$mt': only the last item may take 'rest' (what it leaves is nothing)"; exit 2; }
   [ "$t" != 0 ] || [ -n "${EVAL_AGAIN:-}" ] \
@@ -92,7 +94,7 @@ plan_item() {  # a PLAN item -> m (method), tag, X (its --tag and $ARGS_<TAG>), 
   OFFLINE=(--env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 $P $X --run-dir "$RUNS" --no-progress)
 }
 for mt in $PLAN; do
-  plan_item "$mt"; t=${mt##*:}
+  plan_item "$mt"; t=${mt##*:}; [ "$t" = rest ] || t=$((10#$t))
   if [ "$t" = rest ]; then  # what is left of CALL_BUDGET, less 70 s for the kill margin and the tarballs
     t=$(( CALL_BUDGET - $(since) - 70 ))
     [ "$t" -ge 60 ] || { echo "[$(since) s] $tag: only $t s left of CALL_BUDGET=$CALL_BUDGET; not started"; continue; }
@@ -107,6 +109,9 @@ done
 if [ -n "${EVAL_AGAIN:-}" ]; then  # each item's latest checkpoint evaluated again with these flags
   for mt in $PLAN; do
     plan_item "$mt"
+    case " $EVAL_AGAIN " in *" --eval-replan "*|*" --eval-replan="*)  # re-picks latents: flat methods have none
+      case $m in cql_opal*) ;; *) echo "[$(since) s] $tag: --eval-replan picks latents, $m has none: not evaluated again"; continue;; esac;;
+    esac
     # updates_done of $tag.json, or of a --sweep item's first file (<tag>_<NAME><value>.json)
     n=$(python3 -c "
 import glob, json, os

@@ -59,6 +59,7 @@ def run_plan(tmp_path, plan: str, script: str = "offline_antmaze.sh", args: tupl
     ("cql:60", {"INTEGRATOR": "RK4"}, "give every item a tag"),
     ("cql_opal:60", {"PRETRAIN": "100:1000", "PRIMITIVES": "/tmp"}, "set PRETRAIN or PRIMITIVES, not both"),
     ("a=cql:0 b=iql:60", {}, "0 s trains nothing; it is for EVAL_AGAIN"),
+    ("a=cql:00 b=iql:60", {}, "0 s trains nothing; it is for EVAL_AGAIN"),  # a number, not a string
 ])
 def test_bad_plans_exit_2_before_setup(tmp_path, plan, env, message):
     proc = run_plan(tmp_path, plan, **env)
@@ -234,16 +235,33 @@ def test_plan_loop_builds_each_items_flags_and_eval_again_reevaluates(tmp_path):
 def test_a_zero_second_item_is_only_evaluated_again(tmp_path):
     """METHOD:0 trains nothing in the call: EVAL_AGAIN evaluates the step its earlier call saved,
     and the other items train as usual."""
-    proc, calls = run_recorded(tmp_path, "a=cql:60")
+    proc, calls = run_recorded(tmp_path, "a=cql_opal:60")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    proc, calls = run_recorded(tmp_path, "a=cql:0 b=iql:60", EVAL_AGAIN="--eval-replan 1")
+    proc, calls = run_recorded(tmp_path, "a=cql_opal:0 b=cql_opal_c1:60", EVAL_AGAIN="--eval-policy sample")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "a: 0 s, not trained in this call (EVAL_AGAIN only)" in proc.stdout
     trained = [c for c in _offline_calls(calls) if "--time-limit" in c]
     again = [c for c in _offline_calls(calls) if "--time-limit" not in c]
     assert [_value(c, "--tag") for c in trained] == ["b"]
     assert [_value(c, "--tag") for c in again] == ["a", "b"]
-    assert _value(again[0], "--num-updates") == "1234" and _value(again[0], "--eval-replan") == "1"
+    assert _value(again[0], "--num-updates") == "1234" and _value(again[0], "--eval-policy") == "sample"
+    proc, calls = run_recorded(tmp_path, "a=cql_opal:00 b=cql_opal_c1:060", EVAL_AGAIN="--eval-policy sample")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "a: 0 s, not trained in this call" in proc.stdout
+    assert [_value(c, "--time-limit") for c in _offline_calls(calls) if "--time-limit" in c] == ["60"]
+
+
+def test_eval_replan_is_only_run_again_for_latent_methods(tmp_path):
+    """--eval-replan re-picks z: `offline` refuses it for the flat methods, so the script skips
+    them instead of spending a load on a refusal; the latent items are evaluated again."""
+    proc, calls = run_recorded(tmp_path, "a=cql_opal:60 b=cql:60 c=cql_opal_c1:60 iql:60",
+                               EVAL_AGAIN="--eval-replan 1")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    again = [c for c in _offline_calls(calls) if "--time-limit" not in c]
+    assert [_value(c, "--tag") for c in again] == ["a", "c"]
+    assert all(_value(c, "--eval-replan") == "1" for c in again)
+    assert "b: --eval-replan picks latents, cql has none: not evaluated again" in proc.stdout
+    assert "iql: --eval-replan picks latents, iql has none: not evaluated again" in proc.stdout
 
 
 def test_pretrain_args_reach_pretrain_and_pretrain_name_keeps_its_own_run(tmp_path):
