@@ -3,8 +3,9 @@ files on one plot, e.g. CQL+OPAL against flat CQL trained on one draw of the dat
 
 Each file is one line: the mean over its seeds against its own evaluation points, with +- std
 shaded and each seed drawn thin, so runs that stopped at different budgets still share the
-axes. The x axis is environment steps when every file has them (online RL: `env_steps`) and
-updates otherwise (offline RL, imitation: `step`); files of the two kinds do not mix. The label
+axes. The x axis is each file's `curves.step`, in the unit its `curves.x` names: environment
+steps for online RL (`"x": "env_steps"`, the mean over seeds), updates otherwise (offline RL,
+imitation); files of the two kinds do not mix. The label
 of a line is the file's tag, or `--labels` in file order. Prints one line per file (label, the
 last point's mean +- std, its step).
 """
@@ -26,7 +27,7 @@ class Curve:
     label: str
     x: np.ndarray  # (T,) updates or environment steps
     success: np.ndarray  # (S, T) success rate in [0, 1] per seed
-    x_key: str  # "step" or "env_steps"
+    x_unit: str  # "updates" or "env_steps" (the file's curves.x)
 
     @property
     def mean(self) -> np.ndarray:
@@ -37,8 +38,8 @@ class Curve:
         return self.success.std(0)  # over seeds, as the results files' final_success_std
 
 
-def load_curve(path: str, label: str | None = None, x_key: str | None = None) -> Curve:
-    """One results file's curve; `x_key` forces the x axis ("step" or "env_steps")."""
+def load_curve(path: str, label: str | None = None) -> Curve:
+    """One results file's curve: `curves.step` against `curves.success` (seeds x points)."""
     try:
         with open(path) as f:
             r = json.load(f)
@@ -49,7 +50,7 @@ def load_curve(path: str, label: str | None = None, x_key: str | None = None) ->
     curves = r.get("curves") if isinstance(r, dict) else None
     if not isinstance(curves, dict) or "success" not in curves:
         raise ConfigError(f"{path}: no 'curves' with 'success' (a results file of offline, imitation or online)")
-    key = x_key or ("env_steps" if "env_steps" in curves else "step")
+    key, unit = "step", curves.get("x", "updates")  # online files: step = mean env steps, x = "env_steps"
     if key not in curves:
         raise ConfigError(f"{path}: its curves have no '{key}'")
     x = np.asarray(curves[key], float)
@@ -71,7 +72,7 @@ def load_curve(path: str, label: str | None = None, x_key: str | None = None) ->
     if not np.isfinite(x).all() or np.any(np.diff(x) <= 0):
         raise ConfigError(f"{path}: '{key}' must increase strictly")
     name = label or r.get("tag") or os.path.splitext(os.path.basename(path))[0]
-    return Curve(str(name), x, success, key)
+    return Curve(str(name), x, success, str(unit))
 
 
 def load_curves(paths: list[str], labels: list[str] | None = None) -> list[Curve]:
@@ -80,11 +81,15 @@ def load_curves(paths: list[str], labels: list[str] | None = None) -> list[Curve
     if labels is not None and len(labels) != len(paths):
         raise ConfigError(f"--labels has {len(labels)} names for {len(paths)} files")
     curves = [load_curve(p, None if labels is None else labels[i]) for i, p in enumerate(paths)]
-    if len({c.x_key for c in curves}) > 1:
-        online = [p for p, c in zip(paths, curves, strict=True) if c.x_key == "env_steps"]
+    if len({c.x_unit for c in curves}) > 1:
+        online = [p for p, c in zip(paths, curves, strict=True) if c.x_unit == "env_steps"]
         raise ConfigError(f"the files mix environment steps (online RL: {', '.join(online)}) with "
                           "updates: plot them apart")
     return curves
+
+
+def _unit(c: Curve) -> str:
+    return "environment steps" if c.x_unit == "env_steps" else "updates"
 
 
 def plot(curves: list[Curve], path: str, title: str = "") -> str:
@@ -106,7 +111,7 @@ def plot(curves: list[Curve], path: str, title: str = "") -> str:
             ax.errorbar(c.x, m, yerr=s, color=color, capsize=3, lw=1.2)
         else:
             ax.fill_between(c.x, m - s, m + s, color=color, alpha=0.18)
-    ax.set_xlabel("environment steps" if curves[0].x_key == "env_steps" else "updates")
+    ax.set_xlabel(_unit(curves[0]))
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-2, 102)
@@ -132,8 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--out {a.out}: give a .png path")
     curves = load_curves(a.files, None if a.labels is None else [s.strip() for s in a.labels.split(",")])
     for c in curves:
-        unit = "environment steps" if c.x_key == "env_steps" else "updates"
-        print(f"{c.label}: {100 * c.mean[-1]:.1f} +- {100 * c.std[-1]:.1f} % at {c.x[-1]:.0f} {unit} "
+        print(f"{c.label}: {100 * c.mean[-1]:.1f} +- {100 * c.std[-1]:.1f} % at {c.x[-1]:.0f} {_unit(c)} "
               f"({c.success.shape[0]} seeds)")
     print(f"wrote {plot(curves, a.out, a.title)}")
     return 0

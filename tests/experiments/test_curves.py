@@ -23,16 +23,19 @@ def test_means_and_stds_over_seeds_each_on_its_own_steps(tmp_path):
     np.testing.assert_allclose(ca.mean, [0.3, 0.7])
     np.testing.assert_allclose(ca.std, [0.1, 0.1])  # population std, as final_success_std
     np.testing.assert_array_equal(cb.x, [50000, 100000, 150000])
-    assert ca.x_key == cb.x_key == "step"
+    assert ca.x_unit == cb.x_unit == "updates"
     out = curves.plot([ca, cb], str(tmp_path / "plots" / "c.png"), "title")
     with open(out, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
 def test_online_files_use_environment_steps(tmp_path):
-    a = _write(tmp_path / "a.json", {"step": [1, 2], "env_steps": [1e5, 2e5], "success": [[0.1, 0.2]]})
+    # as experiments/online.py writes them: step = the seeds' mean env steps, x names the unit,
+    # env_steps per seed
+    a = _write(tmp_path / "a.json", {"step": [1e5, 2e5], "x": "env_steps", "env_steps": [[1e5, 2e5 - 8], [1e5, 2e5 + 8]],
+                                     "loop_step": [10, 20], "success": [[0.1, 0.2], [0.3, 0.4]]})
     (c,) = curves.load_curves([a], ["SAC+OPAL"])
-    assert c.x_key == "env_steps" and c.label == "SAC+OPAL"
+    assert c.x_unit == "env_steps" and c.label == "SAC+OPAL"
     np.testing.assert_array_equal(c.x, [1e5, 2e5])
 
 
@@ -69,7 +72,7 @@ def test_bad_files_are_one_line_errors(tmp_path, content, message):
 
 def test_mixed_axes_labels_and_out_are_checked(tmp_path, capsys):
     off = _write(tmp_path / "off.json", {"step": [1, 2], "success": [[0.1, 0.2]]})
-    on = _write(tmp_path / "on.json", {"step": [1, 2], "env_steps": [10, 20], "success": [[0.1, 0.2]]})
+    on = _write(tmp_path / "on.json", {"step": [10, 20], "x": "env_steps", "env_steps": [[10, 20]], "success": [[0.1, 0.2]]})
     with pytest.raises(ConfigError, match="mix environment steps"):
         curves.load_curves([off, on])
     with pytest.raises(ConfigError, match="2 names for 1 files"):
