@@ -93,37 +93,16 @@ def _unit(c: Curve) -> str:
 
 
 def plot(curves: list[Curve], path: str, title: str = "") -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.ticker import EngFormatter
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    from opal_jax.viz.curves import draw_seeds, save, success_axes
+
+    fig, ax = success_axes(_unit(curves[0]), title)
     for i, c in enumerate(curves):
-        color, y = f"C{i % 10}", 100 * c.success
-        for row in y:
-            ax.plot(c.x, row, lw=0.6, alpha=0.35, color=color)
-        m, s = 100 * c.mean, 100 * c.std
-        ax.plot(c.x, m, color=color, lw=2, marker="o", ms=3,
-                label=f"{c.label} ({y.shape[0]} seeds; {m[-1]:.1f} % at {EngFormatter(sep='')(c.x[-1])})")
-        if c.x.size == 1:  # one evaluation (e.g. an EVAL_AGAIN file): a bar, as a band needs two points
-            ax.errorbar(c.x, m, yerr=s, color=color, capsize=3, lw=1.2)
-        else:
-            ax.fill_between(c.x, m - s, m + s, color=color, alpha=0.18)
-    ax.set_xlabel(_unit(curves[0]))
-    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(-2, 102)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+        m = 100 * c.mean
+        draw_seeds(ax, c.x, c.success, color=f"C{i % 10}", marker="o",
+                   label=f"{c.label} ({c.success.shape[0]} seeds; {m[-1]:.1f} % at {EngFormatter(sep='')(c.x[-1])})")
+    return save(fig, ax, path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -837,31 +837,13 @@ def critic_check(history: list[dict], n: int, bounds: tuple[float, float], toler
 def plot_curves(path: str, steps, success, title: str, series: dict[str, Any] | None = None) -> str:
     """Success against updates: each seed thin, the mean thick with +- std shaded. `series`
     ({label: success rows}) draws one such group per label instead (a --sweep's values)."""
-    import matplotlib
+    from opal_jax.viz.curves import draw_seeds, save, success_axes
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
-
-    groups = series if series is not None else {None: success}
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for g, (label, rows) in enumerate(groups.items()):
-        y, color = 100 * np.asarray(rows, float), f"C{g % 10}"  # (S, T)
-        for row in y:
-            ax.plot(steps, row, lw=0.6, alpha=0.4, color=color)
-        m, s = y.mean(0), y.std(0)
-        ax.plot(steps, m, color=color, lw=2, label=label or f"mean of {y.shape[0]} seeds")
-        ax.fill_between(steps, m - s, m + s, color=color, alpha=0.2, label=None if label else "+- std")
-    ax.set_xlabel("updates")
-    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 50k, 1M: six-digit ticks run together
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(-2, 102)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    fig, ax = success_axes("updates", title, size=(5, 3.5))
+    for g, (label, rows) in enumerate((series if series is not None else {None: success}).items()):
+        draw_seeds(ax, steps, rows, color=f"C{g % 10}", label=label or f"mean of {np.shape(rows)[0]} seeds",
+                   band_label=None if label else "+- std")
+    return save(fig, ax, path)
 
 
 # --------------------------------------------------------------------------- main

@@ -451,29 +451,18 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
 
 
 def plot_curves(results: dict[str, dict], path: str, title: str) -> None:
-    import matplotlib
+    """Success against low-level env steps, one line per method: its mean over seeds with the
+    seeds' min-max shaded, and the sampled-z evaluation dashed where it ran."""
+    from opal_jax.viz.curves import draw_seeds, save, success_axes
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for method, r in results.items():
-        x = np.mean(np.asarray(r["curves"]["env_steps"], float), axis=0)
-        y = 100 * np.asarray(r["curves"]["success"], float)
-        line, = ax.plot(x, y.mean(0), label=method)
-        ax.fill_between(x, y.min(0), y.max(0), alpha=0.2, color=line.get_color())
+    fig, ax = success_axes("low-level env steps", title, title_size=None)
+    for i, (method, r) in enumerate(results.items()):
+        color, x = f"C{i % 10}", np.mean(np.asarray(r["curves"]["env_steps"], float), axis=0)
+        draw_seeds(ax, x, r["curves"]["success"], color=color, label=method, band="minmax", seeds=False)
         if "success_sampled" in r["curves"]:
-            ys = 100 * np.asarray(r["curves"]["success_sampled"], float)
-            ax.plot(x, ys.mean(0), ls="--", color=line.get_color(), label=f"{method} (sampled)")
-    ax.set_xlabel("low-level env steps")
-    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 500k, 2M
-    ax.set_ylabel("success rate (%)")
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+            draw_seeds(ax, x, r["curves"]["success_sampled"], color=color, label=f"{method} (sampled)",
+                       band="none", seeds=False, ls="--")
+    save(fig, ax, path, legend_size=None)
 
 
 def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
