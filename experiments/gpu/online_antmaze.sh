@@ -11,7 +11,7 @@
 # An optional 4th field is more `online` arguments, commas for spaces, e.g.
 # "sac_opal:sparse:230:--kl-weight,0.001,--eval-sampled,--tag,kl0.001" (give a --tag, so the
 # run does not overwrite the default-settings results).
-# Results and logs come back as $OUT/online.tgz. Run from the repo root (the `run` tool,
+# Results and logs come back as $OUT/online.tgz (each run appends to its log, so a resumed run keeps the earlier call's lines). Run from the repo root (the `run` tool,
 # carry=[".whl"] plus the primitives if they are carried in).
 set -u
 PRIM=${1:?primitives dir}
@@ -38,7 +38,7 @@ for job in $PLAN; do
        ARGS="--dataset $DATA --env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;
   esac
   timeout $(( t + 120 )) python3 -m opal_jax online $COMMON --reward "$reward" --methods "$methods" $ARGS \
-    --time-limit "$t" $extra > "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" 2>&1
+    --time-limit "$t" $extra >> "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" 2>&1
   grep -vE "warp|^\s*$" "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" | tail -4
   echo "after $(since) s"
   tar czf "$OUT/online.tgz" runs/gpu/results runs/gpu/logs  # after every run: a cut-off call keeps the finished ones

@@ -80,3 +80,7 @@ def test_mixed_axes_labels_and_out_are_checked(tmp_path, capsys):
     assert cli.main(["curves", off, "--out", str(tmp_path / "p.pdf")]) == 2
     assert "give a .png path" in capsys.readouterr().err
     assert not (tmp_path / "p.pdf").exists()
+
+
+def test_legend_steps_are_short():
+    assert [curves._short(x) for x in (573000, 2553597, 246000, 999, 1e6)] == ["573k", "2.55M", "246k", "999", "1M"]
