@@ -2,13 +2,16 @@
 
 The offline-RL table follows the paper's Table 1 layout (one row per environment, one column
 per method, success rate in % as mean +- std over seeds, seed count in brackets when it is not
-4), followed by the paper's own numbers for reference. Results of other experiments (few-shot
-imitation, online RL, ablations with their own tags) go into a second table, one row per
-(environment, method).
+4), followed by the paper's own numbers for reference; few-shot imitation (`il_<method>.json`)
+and online RL (`<method>_<reward>.json`, one row per environment and reward) follow in the
+layouts of the paper's Tables 3 and 4. Every other file (ablations and variants with their own
+tags) goes into a last table, one row per (environment, tag).
 
 A column of one environment can be filled from a tagged file instead of `<column>.json`:
 `results/<env>/table.json` holds `{"columns": {"cql_opal": "cql_opal_r1_fixed5"}}` (the file of
-record for that cell), and the cell names the file it came from. A run that stopped before its
+record for that cell; imitation and online cells are named by their file, e.g. `"il_bc_opal"`,
+`"sac_opal_dense"`), and the cell names the file it came from; the column's own file then
+moves to the last table. A run that stopped before its
 configured updates (a time limit) shows where it stopped, `@161k`: cells at different budgets
 do not compare.
 
@@ -40,6 +43,85 @@ PAPER = {  # Table 1 (success %, 4 seeds), Table 5 ablations
                                "cql_opal_z4": 68.7, "cql_opal_z16": 81.3},
     "antmaze-large-diverse": {"bc": 0.0, "cql": 14.9, "cql_opal": 70.3},
 }
+
+
+# few-shot imitation (paper Table 3) and online RL (Table 4): one row per environment (and reward),
+# the cell of column `key` read from <key><suffix>.json, the default-settings run (tagged variants
+# stay in "Other experiments")
+IMITATION_COLUMNS = [("il_bc", "BC (demos only)"), ("il_bc_pretrained", "BC (pre-trained on the data)"),
+                     ("il_bc_opal", "BC+OPAL")]
+ONLINE_COLUMNS = [("sac", "SAC"), ("sac_bc", "SAC+BC"), ("sac_opal", "SAC+OPAL")]
+PAPER_IMITATION = {  # Table 3: the paper's BC is pre-trained on the dataset, then fit to the demos
+    "antmaze-medium-diverse": {"il_bc_pretrained": 30.1, "il_bc_opal": 81.5},
+    "antmaze-large-diverse": {"il_bc_pretrained": 9.2, "il_bc_opal": 63.5},
+}
+PAPER_ONLINE = {  # Table 4, (env, reward): 2.5e6 env steps on medium, 17.5e6 on large
+    ("antmaze-medium-diverse", "sparse"): {"sac_bc": 0.0, "sac_opal": 81.6},
+    ("antmaze-medium-diverse", "dense"): {"sac_bc": 0.0, "sac_opal": 81.3},
+    ("antmaze-large-diverse", "sparse"): {"sac_bc": 0.0, "sac_opal": 0.0},
+    ("antmaze-large-diverse", "dense"): {"sac_bc": 0.0, "sac_opal": 81.5},
+}
+
+
+def layout_tags() -> set[str]:
+    """The file names (tags) the imitation and online layouts read."""
+    return {k for k, _ in IMITATION_COLUMNS} | {f"{k}_{rw}" for k, _ in ONLINE_COLUMNS for rw in ("sparse", "dense")}
+
+
+def paper_layout(rows: list[dict], columns, reward_rows: bool, paper: dict, last: int = 1,
+                 picks: dict[str, dict[str, str]] | None = None) -> str:
+    """The imitation (`reward_rows` False) or online (True: one row per env and reward, files
+    <key>_<reward>.json) table in the paper's layout, its reference rows after ours; '' if no
+    file fills a cell. Online cells give the env steps their run reached (`@2.55M`). `picks`
+    (table.json) can name another file for a cell, as in the offline table."""
+    by_env: dict[str, dict[str, dict]] = {}
+    for r in rows:
+        by_env.setdefault(r["env"], {})[r["tag"]] = r
+    picked = set()
+    for env, cols in (picks or {}).items():
+        for col, t in cols.items():
+            if env in by_env and t in by_env[env] and col in layout_tags() and t != col:
+                by_env[env][col] = by_env[env][t]
+                picked.add((env, col))
+    keys = [(e, rw) for e in sorted(by_env) for rw in (("sparse", "dense") if reward_rows else (None,))]
+    tag = (lambda k, rw: f"{k}_{rw}") if reward_rows else (lambda k, rw: k)
+    keys = [(e, rw) for e, rw in keys if any(tag(k, rw) in by_env[e] for k, _ in columns)]
+    if not keys:
+        return ""
+    name = (lambda e, rw: f"{e} {rw}") if reward_rows else (lambda e, rw: e)
+    lines = ["| Environment | " + " | ".join(n for _, n in columns) + " |", "|---|" + "---|" * len(columns)]
+    for e, rw in keys:
+        cells = []
+        for k, _ in columns:
+            r = by_env[e].get(tag(k, rw))
+            cells.append("-" if r is None else cell(seed_success(r, last)) + _steps_flag(r)
+                         + (f" · {r['tag']}.json" if (e, tag(k, rw)) in picked else ""))
+        lines.append(f"| {name(e, rw)} | " + " | ".join(cells) + " |")
+    for e, rw in keys:
+        ref = paper.get((e, rw) if reward_rows else e)
+        if ref:
+            lines.append(f"| {name(e, rw)} (paper) | " + " | ".join(
+                f"{ref[k]:.1f}" if k in ref else "-" for k, _ in columns) + " |")
+    shown = [by_env[e][tag(k, rw)] for e, rw in keys for k, _ in columns if tag(k, rw) in by_env[e]]
+    lines += ["", f"Success rate (%, final evaluation), mean +- std over seeds (number of seeds in brackets when "
+                  f"not 4), {_episodes(shown)} evaluation episodes per seed. A cell reads the method's own file "
+                  "(il_<method>.json, <method>_<reward>.json) unless table.json names another; tagged variants "
+                  "are in \"Other experiments\"."]
+    if reward_rows:
+        lines.append("@N: the low-level env steps per seed the run reached (the paper: 2.5M on medium, 17.5M on large).")
+    if picked:
+        lines.append("· <tag>.json: the cell comes from results/<env>/<tag>.json, named in that environment's "
+                     "table.json.")
+    return "\n".join(lines)
+
+
+def _steps_flag(r: dict) -> str:
+    """' @2.55M': the env steps per seed an online run reached (mean over seeds); '' for others."""
+    steps = (r.get("curves") or {}).get("env_steps")
+    if not steps:
+        return ""
+    n = float(np.mean([row[-1] for row in steps]))
+    return f" @{n / 1e6:.3g}M" if n >= 1e6 else f" @{n / 1e3:.3g}k"
 
 
 def load_results(results_dir: str) -> list[dict]:
@@ -179,8 +261,9 @@ def load_picks(results_dir: str, rows: list[dict]) -> dict[str, dict[str, str]]:
         except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
             raise ValueError(f"table: {path}: expected {{\"columns\": {{column: tag}}}} ({e!r})") from None
         for col, tag in cols.items():
-            if col not in OFFLINE_KEYS:
-                raise ValueError(f"table: {path}: {col!r} is not a column (one of {sorted(OFFLINE_KEYS)})")
+            if col not in OFFLINE_KEYS | layout_tags():
+                raise ValueError(f"table: {path}: {col!r} is not a column (one of "
+                                 f"{sorted(OFFLINE_KEYS | layout_tags())})")
             if (env, tag) not in tags:
                 raise ValueError(f"table: {path}: column {col!r} names {tag!r}, but {env}/{tag}.json "
                                  "has no results")
@@ -195,7 +278,7 @@ def offline_table(rows: list[dict], last: int = 1, picks: dict[str, dict[str, st
     picked = {}  # (env, column) -> tag of a file of record other than <column>.json
     for env, cols in (picks or {}).items():
         for col, tag in cols.items():
-            if env in by_env and tag in by_env[env] and tag != col:
+            if env in by_env and tag in by_env[env] and tag != col and col in OFFLINE_KEYS:
                 by_env[env][col] = by_env[env][tag]
                 picked[env, col] = tag
     envs = sorted(e for e, m in by_env.items() if OFFLINE_KEYS & set(m))
@@ -238,8 +321,14 @@ def _episodes(rows) -> str:
     return "/".join(str(e) for e in eps) if eps else "?"
 
 
-def other_table(rows: list[dict], last: int = 1) -> str:
-    other = [r for r in rows if r["tag"] not in OFFLINE_KEYS]
+def other_table(rows: list[dict], last: int = 1, picks: dict[str, dict[str, str]] | None = None) -> str:
+    """Every file no layout table shows: tagged variants, and a column's own file where table.json
+    names another file for that cell."""
+    def shown(r):
+        col_file = (picks or {}).get(r["env"], {}).get(r["tag"], r["tag"])
+        return r["tag"] in OFFLINE_KEYS | layout_tags() and col_file == r["tag"]
+
+    other = [r for r in rows if not shown(r)]
     if not other:
         return ""
     lines = ["| Environment | Method | Success (%) | Seeds | Device | Wall-clock (s) |", "|---|---|---|---|---|---|"]
@@ -273,10 +362,17 @@ def render(results_dir: str = "results", with_details: bool = True, last: int = 
         return f"(no results under {results_dir}/<env>/<method>.json yet)"
     rows = pool_rows(files) if pool else files
     parts = []
-    off = offline_table(rows, last, load_picks(results_dir, rows))
+    picks = load_picks(results_dir, rows)
+    off = offline_table(rows, last, picks)
     if off:
         parts += ["### Offline RL (paper Table 1 layout)", "", off]
-    oth = other_table(rows, last)
+    il = paper_layout(rows, IMITATION_COLUMNS, False, PAPER_IMITATION, last, picks)
+    if il:
+        parts += ["", "### Few-shot imitation, 10 demos (paper Table 3 layout)", "", il]
+    online = paper_layout(rows, ONLINE_COLUMNS, True, PAPER_ONLINE, last, picks)
+    if online:
+        parts += ["", "### Online RL (paper Table 4 layout)", "", online]
+    oth = other_table(rows, last, picks)
     if oth:
         parts += ["", "### Other experiments", "", oth]
     pooled = [r for r in rows if "_parts" in r]
