@@ -92,22 +92,14 @@ def _unit(c: Curve) -> str:
     return "environment steps" if c.x_unit == "env_steps" else "updates"
 
 
-def _short(x: float) -> str:
-    """573000 -> '573k', 2553597 -> '2.55M' (three significant digits)."""
-    for div, unit in ((1e6, "M"), (1e3, "k")):
-        if abs(x) >= div:
-            return f"{x / div:.3g}{unit}"
-    return f"{x:.3g}"
-
-
 def plot(curves: list[Curve], path: str, title: str = "") -> str:
-    from opal_jax.viz.curves import draw_seeds, save, success_axes
+    from opal_jax.viz.curves import draw_seeds, save, short_steps, success_axes
 
     fig, ax = success_axes(_unit(curves[0]), title)
     for i, c in enumerate(curves):
         m = 100 * c.mean
         draw_seeds(ax, c.x, c.success, color=f"C{i % 10}", marker="o",
-                   label=f"{c.label} ({c.success.shape[0]} seeds; {m[-1]:.1f} % at {_short(c.x[-1])})")
+                   label=f"{c.label} ({c.success.shape[0]} seeds; {m[-1]:.1f} % at {short_steps(c.x[-1])})")
     return save(fig, ax, path)
 
 

@@ -63,9 +63,25 @@ PAPER_ONLINE = {  # Table 4, (env, reward): 2.5e6 env steps on medium, 17.5e6 on
 }
 
 
-def layout_tags() -> set[str]:
-    """The file names (tags) the imitation and online layouts read."""
-    return {k for k, _ in IMITATION_COLUMNS} | {f"{k}_{rw}" for k, _ in ONLINE_COLUMNS for rw in ("sparse", "dense")}
+# the file names (tags) the imitation and online layouts read
+LAYOUT_KEYS = frozenset({k for k, _ in IMITATION_COLUMNS}
+                        | {f"{k}_{rw}" for k, _ in ONLINE_COLUMNS for rw in ("sparse", "dense")})
+TABLE_KEYS = OFFLINE_KEYS | LAYOUT_KEYS  # every cell table.json may pick
+
+
+def _by_env_with_picks(rows: list[dict], picks: dict[str, dict[str, str]] | None, keys: frozenset[str]):
+    """{env: {tag: row}} with each picked cell of `keys` (table.json) replaced by its file of
+    record, and {(env, column): tag} of those picks."""
+    by_env: dict[str, dict[str, dict]] = {}
+    for r in rows:
+        by_env.setdefault(r["env"], {})[r["tag"]] = r
+    picked = {}
+    for env, cols in (picks or {}).items():
+        for col, tag in cols.items():
+            if env in by_env and tag in by_env[env] and tag != col and col in keys:
+                by_env[env][col] = by_env[env][tag]
+                picked[env, col] = tag
+    return by_env, picked
 
 
 def paper_layout(rows: list[dict], columns, reward_rows: bool, paper: dict, last: int = 1,
@@ -74,15 +90,7 @@ def paper_layout(rows: list[dict], columns, reward_rows: bool, paper: dict, last
     <key>_<reward>.json) table in the paper's layout, its reference rows after ours; '' if no
     file fills a cell. Online cells give the env steps their run reached (`@2.55M`). `picks`
     (table.json) can name another file for a cell, as in the offline table."""
-    by_env: dict[str, dict[str, dict]] = {}
-    for r in rows:
-        by_env.setdefault(r["env"], {})[r["tag"]] = r
-    picked = set()
-    for env, cols in (picks or {}).items():
-        for col, t in cols.items():
-            if env in by_env and t in by_env[env] and col in layout_tags() and t != col:
-                by_env[env][col] = by_env[env][t]
-                picked.add((env, col))
+    by_env, picked = _by_env_with_picks(rows, picks, LAYOUT_KEYS)
     keys = [(e, rw) for e in sorted(by_env) for rw in (("sparse", "dense") if reward_rows else (None,))]
     tag = (lambda k, rw: f"{k}_{rw}") if reward_rows else (lambda k, rw: k)
     keys = [(e, rw) for e, rw in keys if any(tag(k, rw) in by_env[e] for k, _ in columns)]
@@ -95,7 +103,7 @@ def paper_layout(rows: list[dict], columns, reward_rows: bool, paper: dict, last
         for k, _ in columns:
             r = by_env[e].get(tag(k, rw))
             cells.append("-" if r is None else cell(seed_success(r, last)) + _steps_flag(r)
-                         + (f" · {r['tag']}.json" if (e, tag(k, rw)) in picked else ""))
+                         + (f" · {picked[e, tag(k, rw)]}.json" if (e, tag(k, rw)) in picked else ""))
         lines.append(f"| {name(e, rw)} | " + " | ".join(cells) + " |")
     for e, rw in keys:
         ref = paper.get((e, rw) if reward_rows else e)
@@ -120,8 +128,9 @@ def _steps_flag(r: dict) -> str:
     steps = (r.get("curves") or {}).get("env_steps")
     if not steps:
         return ""
-    n = float(np.mean([row[-1] for row in steps]))
-    return f" @{n / 1e6:.3g}M" if n >= 1e6 else f" @{n / 1e3:.3g}k"
+    from opal_jax.viz.curves import short_steps
+
+    return f" @{short_steps(float(np.mean([row[-1] for row in steps])))}"
 
 
 def load_results(results_dir: str) -> list[dict]:
@@ -261,9 +270,8 @@ def load_picks(results_dir: str, rows: list[dict]) -> dict[str, dict[str, str]]:
         except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
             raise ValueError(f"table: {path}: expected {{\"columns\": {{column: tag}}}} ({e!r})") from None
         for col, tag in cols.items():
-            if col not in OFFLINE_KEYS | layout_tags():
-                raise ValueError(f"table: {path}: {col!r} is not a column (one of "
-                                 f"{sorted(OFFLINE_KEYS | layout_tags())})")
+            if col not in TABLE_KEYS:
+                raise ValueError(f"table: {path}: {col!r} is not a column (one of {sorted(TABLE_KEYS)})")
             if (env, tag) not in tags:
                 raise ValueError(f"table: {path}: column {col!r} names {tag!r}, but {env}/{tag}.json "
                                  "has no results")
@@ -272,15 +280,7 @@ def load_picks(results_dir: str, rows: list[dict]) -> dict[str, dict[str, str]]:
 
 
 def offline_table(rows: list[dict], last: int = 1, picks: dict[str, dict[str, str]] | None = None) -> str:
-    by_env: dict[str, dict[str, dict]] = {}
-    for r in rows:
-        by_env.setdefault(r["env"], {})[r["tag"]] = r
-    picked = {}  # (env, column) -> tag of a file of record other than <column>.json
-    for env, cols in (picks or {}).items():
-        for col, tag in cols.items():
-            if env in by_env and tag in by_env[env] and tag != col and col in OFFLINE_KEYS:
-                by_env[env][col] = by_env[env][tag]
-                picked[env, col] = tag
+    by_env, picked = _by_env_with_picks(rows, picks, OFFLINE_KEYS)  # picked: (env, column) -> tag
     envs = sorted(e for e, m in by_env.items() if OFFLINE_KEYS & set(m))
     if not envs:
         return ""
@@ -326,7 +326,7 @@ def other_table(rows: list[dict], last: int = 1, picks: dict[str, dict[str, str]
     names another file for that cell."""
     def shown(r):
         col_file = (picks or {}).get(r["env"], {}).get(r["tag"], r["tag"])
-        return r["tag"] in OFFLINE_KEYS | layout_tags() and col_file == r["tag"]
+        return r["tag"] in TABLE_KEYS and col_file == r["tag"]
 
     other = [r for r in rows if not shown(r)]
     if not other:

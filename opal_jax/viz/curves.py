@@ -12,6 +12,14 @@ import os
 import numpy as np
 
 
+def short_steps(x: float) -> str:
+    """573000 -> '573k', 2553597 -> '2.55M' (three significant digits), for legends and tables."""
+    for div, unit in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= div:
+            return f"{x / div:.3g}{unit}"
+    return f"{x:.3g}"
+
+
 def success_axes(xlabel: str, title: str = "", *, size=(6, 4), title_size=9):
     """A new (figure, axes) for success % against `xlabel`."""
     import matplotlib

@@ -83,4 +83,6 @@ def test_mixed_axes_labels_and_out_are_checked(tmp_path, capsys):
 
 
 def test_legend_steps_are_short():
-    assert [curves._short(x) for x in (573000, 2553597, 246000, 999, 1e6)] == ["573k", "2.55M", "246k", "999", "1M"]
+    from opal_jax.viz.curves import short_steps
+
+    assert [short_steps(x) for x in (573000, 2553597, 246000, 999, 1e6)] == ["573k", "2.55M", "246k", "999", "1M"]
