@@ -41,7 +41,7 @@ from opal_jax.agents import bc
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.envs.registry import default_dataset_path, integrator_label
 from opal_jax.errors import ConfigError
-from opal_jax.train.logging import utc_now
+from opal_jax.train.logging import utc_now, write_json
 
 # --------------------------------------------------------------------------- shared helpers
 
@@ -167,19 +167,8 @@ def write_results(out_dir: str, env: str, method: str, payload: dict, date: str 
     payload = {"env": env, "tag": method, **payload, "final_success_mean": float(success.mean()),
                "final_success_std": float(success.std()),
                "date": date or utc_now()}
-    with open(path, "w") as f:
-        json.dump(payload, f, indent=1, default=_json_default)
+    write_json(path, payload)
     return path
-
-
-def _json_default(x):
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return float(x)
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
 def load_dataset_for(env: str, path: str | None, num_transitions: int = 0, seed: int = 0,

@@ -53,7 +53,7 @@ from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.envs.registry import integrator_label, resolve_integrator
 from opal_jax.errors import ConfigError
-from opal_jax.train.logging import utc_now
+from opal_jax.train.logging import json_ready, utc_now, write_json
 from opal_jax.train.sharding import shard_batch
 
 
@@ -1071,8 +1071,7 @@ def _write_results(cfg: OfflineConfig, tag: str, runs: list[int], swept: tuple |
                                       "time_limit_s": float(cfg.time_limit), "device": device_name(),
                                       "date": payload["date"]}]
     payload["wall_clock_s_total"] = float(sum(call["wall_clock_s"] for call in payload["calls"]))
-    with open(path, "w") as f:
-        json.dump(payload, f, indent=1, default=_json_default)
+    write_json(path, payload)
     print(f"[offline] {spec.dataset_name} {tag}: success {100 * np.mean(final_success):.1f} +- "
           f"{100 * np.std(final_success):.1f}% over seeds {seeds} ({c['wall']:.0f} s on {device_name()}) -> {path}")
     return payload
@@ -1089,7 +1088,7 @@ def stored_result(path: str, config: dict, ignore: Sequence[str] = (), done: Cal
     except (OSError, ValueError):
         return None
     stored = payload.get("config", {})
-    want = json.loads(json.dumps(config, default=_json_default))
+    want = json_ready(config)
     if not all(stored.get(k) == v for k, v in want.items() if k not in ignore):
         return None
     return payload if done is None or done(payload) else None
@@ -1129,16 +1128,6 @@ def previous_calls(path: str, run_dir: str, resumed_from: int) -> list[dict]:
     with open(path) as f:
         old = json.load(f)
     return list(old.get("calls", [])) if old.get("run_dir") == run_dir else []
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if hasattr(o, "tolist"):
-        return np.asarray(o).tolist()
-    return str(o)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import time
 
@@ -112,6 +113,31 @@ def write_text(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         f.write(text)
+
+
+def json_ready(obj):
+    """`obj` as plain JSON values: numpy scalars and arrays become numbers and lists, tuples lists,
+    and a float that is NaN or infinite becomes None (null), so a results file is strict JSON
+    that any parser reads (Python's `json` would write the bare tokens NaN / Infinity, which
+    `jq`, JavaScript and most other readers reject). Anything else JSON cannot hold becomes its
+    `str`."""
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, (int, str)):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if hasattr(obj, "tolist"):  # numpy / jax scalars and arrays
+        return json_ready(obj.tolist())
+    return str(obj)
+
+
+def write_json(path: str, obj) -> None:
+    """`obj` (through `json_ready`) as indented strict JSON at `path`: the results and summary files."""
+    with open(path, "w") as f:
+        json.dump(json_ready(obj), f, indent=1, allow_nan=False)
 
 
 def report_json(obj, path: str | None = None) -> None:

@@ -27,6 +27,7 @@ import numpy as np
 from opal_jax.agents import opal
 from opal_jax.errors import ConfigError, DatasetError
 from opal_jax.primitives import Primitives
+from opal_jax.train.logging import write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,8 +279,7 @@ def _write_outputs(config: PretrainConfig, prims, seeds, result, val_batch) -> N
     for i, (prim, seed) in enumerate(zip(prims, seeds, strict=True)):
         path = prim.save(os.path.join(config.run_dir, "primitives", f"seed_{seed}"))
         summary["runs"].append({"seed": seed, "path": path, **last_eval.get(i, {})})
-    with open(os.path.join(config.run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    write_json(os.path.join(config.run_dir, "summary.json"), summary)
     if config.plots and val_batch is not None:
         from opal_jax.viz import plot_decoded_rollouts, plot_latents
 

@@ -383,6 +383,10 @@ def test_table_pool_merges_later_seed_files_into_their_method_row(tmp_path, caps
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
+def _no_bare_constants(token):
+    raise AssertionError(f"results file holds the non-JSON token {token}")
+
+
 def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsys):
     from opal_jax.cli import main as cli
 
@@ -417,7 +421,9 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsy
     res2 = str(tmp_path / "results_sampled")
     assert offline.finished_run(offline.parse_args([*argv[1:], "--eval-policy", "sample"])) is None
     assert cli([*argv, "--eval-policy", "sample", "--results-dir", res2]) == 0
-    again = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "bc.json")))
+    again_text = open(os.path.join(res2, "pointmaze-umaze-diverse", "bc.json")).read()
+    again = json.loads(again_text, parse_constant=_no_bare_constants)  # strict JSON: no NaN token
+    assert again["timings"]["updates_per_s_per_seed"] is None  # nothing trained: no rate, null
     assert again["eval_policy"] == "sample" and again["config"]["eval_policy"] == "sample"
     assert again["updates_done"] == 40 and again["curves"]["step"] == [40]
     assert csv.read_text() == before
