@@ -50,10 +50,10 @@ def load_curve(path: str, label: str | None = None) -> Curve:
     curves = r.get("curves") if isinstance(r, dict) else None
     if not isinstance(curves, dict) or "success" not in curves:
         raise ConfigError(f"{path}: no 'curves' with 'success' (a results file of offline, imitation or online)")
-    key, unit = "step", curves.get("x", "updates")  # online files: step = mean env steps, x = "env_steps"
-    if key not in curves:
-        raise ConfigError(f"{path}: its curves have no '{key}'")
-    x = np.asarray(curves[key], float)
+    unit = curves.get("x", "updates")  # online files: step = mean env steps, x = "env_steps"
+    if "step" not in curves:
+        raise ConfigError(f"{path}: its curves have no 'step'")
+    x = np.asarray(curves["step"], float)
     try:
         success = np.asarray(curves["success"], float)
     except ValueError:
@@ -61,16 +61,16 @@ def load_curve(path: str, label: str | None = None) -> Curve:
     if success.ndim == 1:
         success = success[None]
     if x.ndim != 1 or x.size == 0:
-        raise ConfigError(f"{path}: '{key}' must be a non-empty list of numbers, got shape {x.shape}")
+        raise ConfigError(f"{path}: 'step' must be a non-empty list of numbers, got shape {x.shape}")
     if success.ndim != 2 or success.shape[1] != x.size:
         raise ConfigError(f"{path}: 'success' has shape {success.shape}; expected (seeds, {x.size}), "
-                          f"one value per point of '{key}'")
+                          "one value per point of 'step'")
     bad = np.argwhere(~np.isfinite(success))
     if bad.size:
         s, t = bad[0]
-        raise ConfigError(f"{path}: 'success' is not finite at seed row {s}, point {t} ({key} {x[t]:g})")
+        raise ConfigError(f"{path}: 'success' is not finite at seed row {s}, point {t} (step {x[t]:g})")
     if not np.isfinite(x).all() or np.any(np.diff(x) <= 0):
-        raise ConfigError(f"{path}: '{key}' must increase strictly")
+        raise ConfigError(f"{path}: 'step' must increase strictly")
     name = label or r.get("tag") or os.path.splitext(os.path.basename(path))[0]
     return Curve(str(name), x, success, str(unit))
 

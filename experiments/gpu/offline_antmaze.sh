@@ -47,7 +47,7 @@ ENV=${1:-antmaze-medium-diverse}
 PLAN=${2-"cql_opal:240 iql:90 cql:90 cql_opal_c1:60 bc:40"}  # "" = data (+ PRETRAIN) only
 OUT=${OUT:-runs/gpu/out}
 . experiments/gpu/physics.sh  # INTEGRATOR checked (Euler = unset), data_file, runs_dir
-read -ra items <<< "$PLAN"; n=${#items[@]}; i=0
+read -ra items <<< "$PLAN"; n=${#items[@]}; i=0; plan=()
 for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before any device time goes
   m=${mt%%:*}; [ "${m#*=}" = "$m" ] || [[ ${m%%=*} =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
     || { echo "offline_antmaze.sh: tag '${m%%=*}' must be a shell name (letters, digits, _)"; exit 2; }
@@ -60,7 +60,9 @@ for mt in $PLAN; do  # a TAG=METHOD tag names $ARGS_TAG: check them all before a
     || { echo "offline_antmaze.sh: '$mt': 0 s trains nothing; it is for EVAL_AGAIN, which is not set"; exit 2; }
   [ -z "${INTEGRATOR:-}" ] || [ "${m#*=}" != "$m" ] \
     || { echo "offline_antmaze.sh: with INTEGRATOR=$INTEGRATOR give every item a tag (e.g. cql_opal_rk4=cql_opal:300): '$m' would share its results file with the Euler runs"; exit 2; }
+  plan+=("${mt%:*}:$t")
 done
+PLAN="${plan[*]:-}"  # checked, with each item's seconds as a number
 if [ -n "${PRIMITIVES:-}" ]; then  # also before any device time goes
   [ -z "${PRETRAIN:-}" ] || { echo "offline_antmaze.sh: set PRETRAIN or PRIMITIVES, not both"; exit 2; }
   [ -f "$PRIMITIVES/config.json" ] || { echo "offline_antmaze.sh: PRIMITIVES=$PRIMITIVES has no config.json"; exit 2; }
@@ -94,7 +96,7 @@ plan_item() {  # a PLAN item -> m (method), tag, X (its --tag and $ARGS_<TAG>), 
   OFFLINE=(--env "$ENV" --dataset "$DATA" --method "$m" --seeds 0,1,2,3 $P $X --run-dir "$RUNS" --no-progress)
 }
 for mt in $PLAN; do
-  plan_item "$mt"; t=${mt##*:}; [ "$t" = rest ] || t=$((10#$t))
+  plan_item "$mt"; t=${mt##*:}
   if [ "$t" = rest ]; then  # what is left of CALL_BUDGET, less 70 s for the kill margin and the tarballs
     t=$(( CALL_BUDGET - $(since) - 70 ))
     [ "$t" -ge 60 ] || { echo "[$(since) s] $tag: only $t s left of CALL_BUDGET=$CALL_BUDGET; not started"; continue; }
