@@ -828,7 +828,7 @@ def critic_check(history: list[dict], n: int, bounds: tuple[float, float], toler
     slack = tolerance * (hi - lo)
     q = [last[i][1] for i in range(n)]
     out = {"metric": key, "step": max(s for s, _ in last.values()), "q": q, "return_bounds": [lo, hi],
-           "tolerance": tolerance, "outside": [bool(v < lo - slack or v > hi + slack) for v in q]}
+           "tolerance": tolerance, "outside": [not lo - slack <= v <= hi + slack for v in q]}  # NaN: outside
     if behaviour_return is not None:
         out["behaviour_return"] = float(behaviour_return)
     return out

@@ -678,6 +678,7 @@ def test_critic_check_flags_only_the_runs_whose_last_q_is_far_outside_the_bounds
     assert offline.critic_check(hist, 2, (-100.0, 0.0), tolerance=0.0)["outside"] == [True, True]
     iql = [{"step": 10, "run": 0, "q": 60.0}]
     assert offline.critic_check(iql, 1, (-100.0, 0.0))["outside"] == [True]  # above the best return
+    assert offline.critic_check([{"step": 10, "run": 0, "q": float("nan")}], 1, (-100.0, 0.0))["outside"] == [True]
     assert offline.critic_check([{"step": 10, "run": 0, "bc_loss": 1.0}], 1, (-1.0, 0.0)) is None
     assert offline.critic_check(hist[:1], 2, (-100.0, 0.0)) is None  # run 1 logged nothing
 
