@@ -381,12 +381,12 @@ def test_table_pool_merges_later_seed_files_into_their_method_row(tmp_path, caps
         table.render(res, pool=True)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(1800)
 def _no_bare_constants(token):
     raise AssertionError(f"results file holds the non-JSON token {token}")
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsys):
     from opal_jax.cli import main as cli
 

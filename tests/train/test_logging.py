@@ -27,4 +27,3 @@ def test_write_json_writes_strict_json_that_reads_back_as_json_ready_gives_it(tm
     text = open(path).read()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text, parse_constant=_strict) == {"rate": None, "curve": [[0.25, None]], "n": 7}
-
