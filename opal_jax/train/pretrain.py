@@ -251,9 +251,9 @@ def pretrain(dataset, config: PretrainConfig | None = None, *, seeds: Sequence[i
                        time_limit_s=float(config.time_limit), eval_reserve_s=10.0)
     if config.run_dir:
         os.makedirs(config.run_dir, exist_ok=True)
-        with open(os.path.join(config.run_dir, "opal_config.json"), "w") as f:
-            json.dump({"pretrain": dataclasses.asdict(config), "model": dataclasses.asdict(cfg),
-                       "dataset": ds.source, "train_windows": data.num_windows}, f, indent=1)
+        write_json(os.path.join(config.run_dir, "opal_config.json"),
+                   {"pretrain": dataclasses.asdict(config), "model": dataclasses.asdict(cfg),
+                    "dataset": ds.source, "train_windows": data.num_windows})
     from opal_jax.train.sharding import make_mesh, parse_devices
 
     n_dev = parse_devices(config.devices)
