@@ -141,8 +141,9 @@ def write_json(path: str, obj) -> None:
 
 
 def report_json(obj, path: str | None = None) -> None:
-    """A CLI report: `obj` as indented JSON on stdout and, with `path` (its `--out FILE`), in that file."""
-    text = json.dumps(obj, indent=1)
+    """A CLI report: `obj` as indented strict JSON (through `json_ready`, like the results files) on
+    stdout and, with `path` (its `--out FILE`), in that file."""
+    text = json.dumps(json_ready(obj), indent=1, allow_nan=False)
     print(text)
     if path:
         write_text(path, text + "\n")

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from opal_jax.train.logging import json_ready, write_json
+from opal_jax.train.logging import json_ready, report_json, write_json
 
 
 def _strict(token):
@@ -27,3 +27,11 @@ def test_write_json_writes_strict_json_that_reads_back_as_json_ready_gives_it(tm
     text = open(path).read()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text, parse_constant=_strict) == {"rate": None, "curve": [[0.25, None]], "n": 7}
+
+
+def test_report_json_prints_and_writes_the_same_strict_json(tmp_path, capsys):
+    path = str(tmp_path / "sub" / "report.json")
+    report_json({"rate": np.float64("nan"), "seeds": np.arange(2), "ok": True}, path)
+    printed = capsys.readouterr().out
+    assert printed == open(path).read()
+    assert json.loads(printed, parse_constant=_strict) == {"rate": None, "seeds": [0, 1], "ok": True}
