@@ -134,16 +134,22 @@ def json_ready(obj):
     return str(obj)
 
 
+def json_text(obj) -> str:
+    """`obj` (through `json_ready`) as indented strict JSON text: what `write_json` and
+    `report_json` write."""
+    return json.dumps(json_ready(obj), indent=1, allow_nan=False)
+
+
 def write_json(path: str, obj) -> None:
-    """`obj` (through `json_ready`) as indented strict JSON at `path`: the results and summary files."""
+    """`obj` as `json_text` at `path`: the results and summary files."""
     with open(path, "w") as f:
-        json.dump(json_ready(obj), f, indent=1, allow_nan=False)
+        f.write(json_text(obj))
 
 
 def report_json(obj, path: str | None = None) -> None:
-    """A CLI report: `obj` as indented strict JSON (through `json_ready`, like the results files) on
-    stdout and, with `path` (its `--out FILE`), in that file."""
-    text = json.dumps(json_ready(obj), indent=1, allow_nan=False)
+    """A CLI report: `obj` as `json_text` (strict, like the results files) on stdout and, with
+    `path` (its `--out FILE`), in that file."""
+    text = json_text(obj)
     print(text)
     if path:
         write_text(path, text + "\n")
