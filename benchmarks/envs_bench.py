@@ -151,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         first = f"  first call {r['first_call_s']:.1f} s" if "first_call_s" in r else ""
         print(f"{r['what']:<52} batch {r['batch']:>5}  {r['steps_per_s']:>12,.0f} env steps/s  {r['device']}{first}")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=1)
+        from opal_jax.train.logging import write_json  # strict JSON, like the results files
+        write_json(args.out, rows)
     return 0
 
 

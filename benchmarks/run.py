@@ -495,8 +495,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[bench] {name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
         add_ratios(ctx.rows)
         if cfg.out:
-            with open(cfg.out, "w") as f:
-                json.dump(ctx.rows, f, indent=1)
+            from opal_jax.train.logging import write_json  # strict JSON, like the results files
+            write_json(cfg.out, ctx.rows)
     print(format_table(ctx.rows))
     return 1 if any("error" in r for r in ctx.rows) else 0
 

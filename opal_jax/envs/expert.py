@@ -40,7 +40,7 @@ from opal_jax.cli import add_dataclass_flags
 from opal_jax.envs import antmaze
 from opal_jax.envs.core import EnvState, MjxEnv, wrap_for_training
 from opal_jax.errors import ConfigError
-from opal_jax.train.logging import utc_now
+from opal_jax.train.logging import utc_now, write_json
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 WEIGHTS = os.path.join(ASSETS, "ant_controller.msgpack")
@@ -348,8 +348,7 @@ def evaluate_controller(cfg: ExpertConfig, argv: list[str] | None = None) -> lis
                "device": _device(), "weights": cfg.weights or WEIGHTS, **summary, "seed": cfg.seed,
                "date": utc_now()}
         suffix = "" if cfg.integrator == "Euler" else f"_{cfg.integrator}"
-        with open(os.path.join(cfg.out, f"controller_eval_{maze}{suffix}.json"), "w") as f:
-            json.dump(row, f, indent=1)
+        write_json(os.path.join(cfg.out, f"controller_eval_{maze}{suffix}.json"), row)
         print(json.dumps(row), flush=True)
         rows.append(row)
     return rows
@@ -436,8 +435,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_clock_seconds": round(time.time() - t_start, 1),
     }
     for path in result_paths:
-        with open(path, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json(path, result)
     np.savez(os.path.join(cfg.out, "eval_trajectories.npz"), xy=np.asarray(out["xy"]), goal=np.asarray(out["goal"]),
              success=np.asarray(out["success"]) > 0)
     print(json.dumps({k: result[k] for k in ("updates", "env_steps", "train_seconds", "train_env_steps_per_s",
