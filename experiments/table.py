@@ -128,7 +128,7 @@ def _steps_flag(r: dict) -> str:
     steps = (r.get("curves") or {}).get("env_steps")
     if not steps:
         return ""
-    from opal_jax.viz.curves import short_steps
+    from opal_jax.viz.curves import short_steps  # not at the top: opal_jax.viz imports jax
 
     return f" @{short_steps(float(np.mean([row[-1] for row in steps])))}"
 
@@ -237,18 +237,16 @@ def critic_flag(r: dict) -> str:
     return f" [Q out {sum(flags)}/{len(flags)}]" if any(flags) else ""
 
 
-def _short(n: int) -> str:
-    return f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1e3:g}k" if n >= 1000 else str(n)
-
-
 def budget_flag(r: dict) -> str:
     """' @161k' when the run stopped (time limit) before the updates its config asked for; '' when
     it finished or the file does not say (imitation, online). A pooled row lists its files' stops."""
+    from opal_jax.viz.curves import short_steps
+
     stops = []
     for p in r.get("_parts", [r]):
         done, target = p.get("updates_done"), (p.get("config") or {}).get("num_updates")
         if done is not None and target is not None and done < target:
-            stops.append(_short(int(done)))
+            stops.append(short_steps(int(done)))
     return f" @{'/'.join(dict.fromkeys(stops))}" if stops else ""
 
 

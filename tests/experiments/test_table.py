@@ -50,3 +50,9 @@ def test_no_imitation_or_online_files_no_such_tables(tmp_path):
     (d / "cql.json").write_text(json.dumps({"final_success": [0.5]}))
     md = table.render(str(tmp_path / "res"), with_details=False)
     assert "Few-shot imitation" not in md and "Online RL" not in md and "| 50.0 +- 0.0 (1) |" in md
+
+
+def test_budget_flag_rounds_where_a_run_stopped_to_three_significant_digits_like_the_plots():
+    assert table.budget_flag({"updates_done": 161_234, "config": {"num_updates": 1_000_000}}) == " @161k"
+    assert table.budget_flag({"updates_done": 1_234_567, "config": {"num_updates": 2_000_000}}) == " @1.23M"
+    assert table.budget_flag({"updates_done": 1_000_000, "config": {"num_updates": 1_000_000}}) == ""
