@@ -145,17 +145,23 @@ def test_oracle_episodes_known_answers():
     from opal_jax.envs.controllers import PointPD
 
     env = make_env("pointmaze-umaze")
+    tipping = make_env("pointmaze-umaze")
+    tipping.upside_down = lambda obs: obs[..., 0] < 100.0  # 'on its back' everywhere
     cfg = OPALConfig(obs_dim=4, act_dim=2, c=1, latent_dim=2, hidden=8, gru_layers=1)
     prim = P.Primitives(params=init_params(jax.random.key(0), cfg), config=cfg)
     first_action = lambda p, obs_seq, act_seq: act_seq[0]  # noqa: E731
     play_z = lambda p, obs, z: z  # noqa: E731
-    out = fidelity.oracle_episodes(prim, env, PointPD(), None, 4, horizon=150, encode_fn=first_action, decode_fn=play_z)
+    # (the upside-down test changes only what is reported: the ball's episodes are env's)
+    out = fidelity.oracle_episodes(prim, tipping, PointPD(), None, 4, horizon=150, encode_fn=first_action,
+                                   decode_fn=play_z)
     assert out["oracle_episodes"] == 4
     assert out["controller_success"] == 1.0  # PD + planner reach the umaze goal within 150 steps
     assert out["oracle_success"] == out["controller_success"]
+    assert out["oracle_flipped"] == 1.0 and out["controller_flipped"] == 1.0
     still = fidelity.oracle_episodes(prim, env, PointPD(), None, 4, horizon=150, encode_fn=first_action,
                                      decode_fn=lambda p, obs, z: jnp.zeros(2), with_controller=False)
     assert still["oracle_success"] == 0.0 and "controller_success" not in still  # the controller: `out`'s
+    assert "oracle_flipped" not in still  # an env without the upside-down test reports no flips
     # noise on z: 0 leaves the oracle the controller; noise far above the actions' range (the
     # ball's actions are clipped to [-1, 1]) turns the plan into a random walk that misses the goal
     assert out["oracle_z_noise"] == 0.0
@@ -165,12 +171,9 @@ def test_oracle_episodes_known_answers():
     with pytest.raises(ConfigError, match="z_noise"):
         fidelity.oracle_episodes(prim, env, PointPD(), None, 2, horizon=10, z_noise=-1.0)
     cfg5 = OPALConfig(obs_dim=4, act_dim=2, c=C, latent_dim=2, hidden=8, gru_layers=1)
-    tipping = make_env("pointmaze-umaze")
-    tipping.upside_down = lambda obs: obs[..., 0] < 100.0  # 'on its back' everywhere
     real = fidelity.oracle_episodes(P.Primitives(params=init_params(jax.random.key(0), cfg5), config=cfg5), tipping,
-                                    PointPD(), None, 2, horizon=23)  # 23: the last window is cut at the horizon
-    assert 0.0 <= real["oracle_success"] <= 1.0 and real["oracle_flipped"] == 1.0 and real["controller_flipped"] == 1.0
-    assert "oracle_flipped" not in out
+                                    PointPD(), None, 2, horizon=23, with_controller=False)  # 23: the last window
+    assert 0.0 <= real["oracle_success"] <= 1.0 and real["oracle_flipped"] == 1.0  # is cut at the horizon
     with pytest.raises(ConfigError):
         fidelity.oracle_episodes(prim, env, PointPD(), None, 0)
     mazeless = make_env("pointmaze-umaze")

@@ -22,6 +22,19 @@ def umaze():
     return make_env("pointmaze-umaze")
 
 
+@pytest.fixture(scope="module")
+def roll(umaze):
+    """jit(data, actions (T, 2)) -> the mjx.Data after each of the T env steps (`pipeline_step`),
+    stacked; one compilation for the tests below (they roll the same number of steps)."""
+    return jax.jit(lambda data, actions: jax.lax.scan(lambda d, a: (umaze.pipeline_step(d, a),) * 2, data, actions)[1])
+
+
+def _init(umaze, qpos, qvel):
+    """`pipeline_init` jitted, committed to the device like `mjx.forward`'s output (whose model
+    arrays are), so `roll` compiles once for both."""
+    return jax.device_put(jax.jit(umaze.pipeline_init)(jnp.asarray(qpos), jnp.asarray(qvel)), jax.devices()[0])
+
+
 def test_model_is_small_and_contacts_are_ball_vs_walls(umaze):
     m = umaze.mj_model
     assert m.nq == 2 and m.nu == 2 and umaze.observation_size == 4 and umaze.action_size == 2
@@ -39,43 +52,30 @@ def test_model_is_small_and_contacts_are_ball_vs_walls(umaze):
         assert bool(collides) == name.startswith("wall_"), name
 
 
-def test_steps_after_pipeline_init_equal_steps_after_a_full_forward(umaze):
+def test_steps_after_pipeline_init_equal_steps_after_a_full_forward(umaze, roll):
     """`pipeline_init` runs only the kinematics, not `mjx.forward`: the steps that follow are
     bit-identical, here from a start pressed into the east wall (a contact at the first step)."""
     from mujoco import mjx
 
-    qpos, qvel = jnp.array([9.7, 0.3]), jnp.array([2.0, -1.0])
-    # committed to the device like `full` (forward's model arrays are), so `roll` compiles once
-    light = jax.device_put(jax.jit(umaze.pipeline_init)(qpos, qvel), jax.devices()[0])
+    light = _init(umaze, [9.7, 0.3], [2.0, -1.0])
     full = jax.jit(mjx.forward)(umaze.sys, light)  # what pipeline_init ran before (warm start still 0)
     np.testing.assert_array_equal(light.qpos, full.qpos)
     np.testing.assert_array_equal(light.xpos, full.xpos)  # body poses are there before a step
-    actions = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (6, 2)), jnp.float32).at[0].set(1.0)
-
-    @jax.jit
-    def roll(data):
-        return jax.lax.scan(lambda d, a: (umaze.pipeline_step(d, a),) * 2, data, actions)[1]
-
-    a, b = roll(light), roll(full)
+    # 100 steps, as the next test rolls (one compilation of `roll`)
+    actions = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (100, 2)), jnp.float32).at[0].set(1.0)
+    a, b = roll(light, actions), roll(full, actions)
     assert float(jnp.max(jnp.abs(b.qfrc_constraint[0]))) > 0  # the wall pushed back at the first step
     for field in ("qpos", "qvel", "qacc", "qacc_warmstart", "time"):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
 
 
-def test_mjx_matches_cpu_mujoco(umaze):
+def test_mjx_matches_cpu_mujoco(umaze, roll):
     """Same initial state, same actions (driving into walls and along them), 100 env steps."""
     rng = np.random.default_rng(0)
     actions = np.clip(np.repeat(rng.uniform(-1, 1, size=(10, 2)), 10, axis=0) + [0.6, 0.0], -1, 1)
     actions = actions.astype(np.float32)
-    data0 = umaze.pipeline_init(jnp.array([0.3, -0.05]), jnp.zeros(2))
-
-    def roll(data, acts):
-        def f(d, a):
-            d = umaze.pipeline_step(d, a)
-            return d, d.qpos
-        return jax.lax.scan(f, data, acts)[1]
-
-    mjx_xy = np.asarray(jax.jit(roll)(data0, actions))
+    data0 = _init(umaze, [0.3, -0.05], np.zeros(2, np.float32))
+    mjx_xy = np.asarray(roll(data0, jnp.asarray(actions)).qpos)
 
     m = umaze.mj_model
     d = mujoco.MjData(m)

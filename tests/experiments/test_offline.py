@@ -228,25 +228,29 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert all(0.0 <= x <= 1.0 for x in pq["final_success"]) and len(pq["final_success"]) == 2
     assert json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "cql_opal_z2.json"))) == out
     # one shared set of primitives (--primitives DIR) for both seeds, evaluated with prior_q from the start
+    # (the evaluation flags of the call above: the same evaluator, compiled once)
     shared = os.path.join(tmp_path, "runs", "cql_opal_z2", "pretrain", "primitives", "seed_0")
     assert cli(["offline", "--method", "cql_opal", "--seeds", "0,1", "--tag", "shared", "--primitives", shared,
                 "--c", "4", "--latent-dim", "2",
                 "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common, "--num-updates", "10",
-                "--eval-policy", "prior_q", "--eval-candidates", "3", "--results-dir", res2]) == 0
+                "--eval-policy", "prior_q", "--eval-candidates", "4", "--eval-replan", "2", "--results-dir", res2]) == 0
     sh = json.load(open(os.path.join(res2, "pointmaze-umaze-diverse", "shared.json")))
     assert sh["eval_policy"] == "prior_q" and sh["curves"]["step"] == [10] and len(sh["final_success"]) == 2
-    # the task policy's bound of z swept: each value's runs train in their own box, and the 2-box
-    # file equals a plain run with --z-scale 2
-    zs = ["offline", "--method", "cql_opal", "--seeds", "0", "--primitives", shared, "--c", "4", "--latent-dim", "2",
+    assert sh["eval_replan"] == 2 and sh["config"]["eval_candidates"] == 4
+    # the task policy's bound of z swept (seed 0): each value's runs train in their own box, and
+    # the 2-box file equals seed 0 of a plain run with --z-scale 2 (seeds 0 and 1: two runs, as the
+    # sweep and the call above, so its programs have their shapes)
+    zs = ["offline", "--method", "cql_opal", "--primitives", shared, "--c", "4", "--latent-dim", "2",
           "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common, "--num-updates", "10"]
-    assert cli([*zs, "--tag", "zs", "--sweep", "z_scale=0.5,2"]) == 0
-    assert cli([*zs, "--tag", "z2", "--z-scale", "2"]) == 0
+    assert cli([*zs, "--seeds", "0", "--tag", "zs", "--sweep", "z_scale=0.5,2"]) == 0
+    assert cli([*zs, "--seeds", "0,1", "--tag", "z2", "--z-scale", "2"]) == 0
     got = {v: json.load(open(os.path.join(res, "pointmaze-umaze-diverse", f"{t}.json")))
            for v, t in ((0.5, "zs_z_scale0.5"), (2.0, "zs_z_scale2"), ("solo", "z2"))}
     for v in (0.5, 2.0):
         assert got[v]["z_scale"] == [v] and got[v]["learner_hparams"]["action_scale"] == v
-    assert got["solo"]["z_scale"] == [2.0]
-    np.testing.assert_allclose(got[2.0]["critic_check"]["q"], got["solo"]["critic_check"]["q"], rtol=1e-4)
+        assert got[v]["seeds"] == [0]
+    assert got["solo"]["z_scale"] == [2.0, 2.0] and got["solo"]["seeds"] == [0, 1]
+    np.testing.assert_allclose(got[2.0]["critic_check"]["q"], got["solo"]["critic_check"]["q"][:1], rtol=1e-4)
     assert not np.allclose(got[0.5]["critic_check"]["q"], got[2.0]["critic_check"]["q"])
     with pytest.raises(ConfigError, match="--sweep"):
         offline.resolve(offline.parse_args(["--method", "cql", "--sweep", "z_scale=1,2"]))  # raw actions stay in [-1, 1]
@@ -392,17 +396,21 @@ def test_cli_time_limit_stops_early_and_the_same_command_resumes(tmp_path, capsy
 
     data = _tiny_pointmaze_dataset(str(tmp_path / "tiny.hdf5"))
     res = str(tmp_path / "results")
+    # BC on the smoke test's data, seeds and TINY flags: in one process its chunk and evaluator
+    # (memoised on the setting) are the ones that test compiled. Evaluated at the end only.
     argv = ["offline", "--env", "pointmaze-umaze-diverse", "--dataset", data, "--results-dir", res,
-            "--method", "bc", "--seeds", "0", "--run-dir", str(tmp_path / "runs"), *TINY, "--num-updates", "40"]
-    # a budget spent before training starts: one chunk (10 updates), evaluated, checkpointed
-    assert cli([*argv, "--time-limit", "0.001", "--eval-reserve", "0"]) == 0
+            "--method", "bc", "--seeds", "0,1", "--run-dir", str(tmp_path / "runs"), *TINY, "--num-updates", "40",
+            "--eval-every", "40"]
+    # a budget the evaluation's reserve already spends (however fast the compiled programs come):
+    # one chunk (10 updates), evaluated, checkpointed
+    assert cli([*argv, "--time-limit", "0.001", "--eval-reserve", "5"]) == 0
     cut = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
     assert cut["updates_done"] == 10 and cut["stopped_by_time_limit"] is True
     assert cut["curves"]["step"] == [10]
     assert cli(argv) == 0
     done = json.load(open(os.path.join(res, "pointmaze-umaze-diverse", "bc.json")))
     assert done["updates_done"] == 40 and done["stopped_by_time_limit"] is False
-    assert done["curves"]["step"] == [10, 20, 30, 40]  # the cut call's evaluation is kept
+    assert done["curves"]["step"] == [10, 40]  # the cut call's evaluation is kept
     assert [c["updates_reached"] for c in done["calls"]] == [10, 40]  # both calls on record
     assert done["wall_clock_s_total"] == pytest.approx(sum(c["wall_clock_s"] for c in done["calls"]))
     assert "| bc | cpu" in table.render(res) and "| 40 | 2 |" in table.render(res)
@@ -518,16 +526,17 @@ def test_cql_opal_seed_with_its_own_bound_in_a_vmap_equals_its_solo_run():
                         next_observations=jnp.asarray(rng.normal(size=(B, 3)), jnp.float32),
                         dones=jnp.zeros(B), discount_sum=jnp.full(B, 3.0))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    many = jax.vmap(init_p)(keys, jnp.arange(2))
-    solo = init_s(keys[1], 0)
+    # each side one jit, as training runs them (op by op, the update alone took ~40 s of compiles)
+    many = jax.jit(jax.vmap(init_p))(keys, jnp.arange(2))
+    solo = jax.jit(init_s)(keys[1], 0)
     np.testing.assert_allclose(np.asarray(many.hparams.action_scale), [4.0, 1.0])
     k = jax.random.PRNGKey(5)
-    many, _ = jax.vmap(update_p, in_axes=(0, None, None))(many, batch, k)
-    solo, _ = update_s(solo, batch, k)
+    many, _ = jax.jit(jax.vmap(update_p, in_axes=(0, None, None)))(many, batch, k)
+    solo, _ = jax.jit(update_s)(solo, batch, k)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a[1], b, rtol=1e-5, atol=1e-6), many, solo)
     obs = jnp.asarray(rng.normal(size=(50, 3)) * 30, jnp.float32)  # far out: the tanh saturates
-    a_many = jax.vmap(lambda p: act(p, obs))(jax.vmap(params_of)(many))
-    np.testing.assert_allclose(a_many[1], act_s(params_of_s(solo), obs), rtol=1e-5, atol=1e-6)
+    a_many = jax.jit(lambda m: jax.vmap(lambda p: act(p, obs))(jax.vmap(params_of)(m)))(many)
+    np.testing.assert_allclose(a_many[1], jax.jit(lambda s: act_s(params_of_s(s), obs))(solo), rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(a_many[1]))) <= 1.0 and float(jnp.max(jnp.abs(a_many[0]))) <= 4.0
     assert float(jnp.max(jnp.abs(a_many[0]))) > 1.0  # seed 0's box really is wider
 

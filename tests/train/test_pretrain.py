@@ -112,9 +112,10 @@ def test_init_from_starts_every_seed_at_the_saved_weights(tmp_path):
     assert pt.main(["--dataset", data, "--num-updates", "10", "--run-dir", first] + TINY) == 0
     saved = os.path.join(first, "primitives", "seed_0")
     start = P.Primitives.load(saved)
-    # lr 0: Adam moves nothing, so both seeds end exactly at the weights they started from
+    # lr 0: Adam moves nothing, so both seeds end exactly at the weights they started from (the
+    # sizes of TINY's two-seed CLI run: in one process its compiled chunk serves)
     out = pt.pretrain(data, num_updates=5, lr=0.0, seeds=(3, 4), init_from=saved, c=3, hidden=16, latent_dim=4,
-                      batch_size=32, log_every=5, progress=False, val_fraction=0.0)
+                      batch_size=8, log_every=5, progress=False)
     for prim in out:
         jax.tree.map(np.testing.assert_array_equal, start.params, prim.params)
     # training on from them: the held-out NLL continues from the saved run's (10 updates), below
@@ -140,9 +141,10 @@ def test_decoder_size_flags_reach_the_saved_primitives_and_old_files_load_as_the
     assert prim.params["decoder"]["trunk"]["hidden_2"]["kernel"].shape == (24, 24)
     obs = jnp.zeros((4, 3))
     assert P.decode(prim, obs, jnp.zeros((4, 4))).shape == (4, 2)
-    # a file from before these fields (no decoder_* keys) is the paper's 2 x H decoder
+    # a file from before these fields (no decoder_* keys) is the paper's 2 x H decoder (trained
+    # as TINY's one-seed CLI runs: in one process their compiled chunk serves)
     plain = pt.pretrain(data, num_updates=5, c=3, hidden=16, latent_dim=4, batch_size=8, log_every=5,
-                        progress=False, val_fraction=0.0)
+                        progress=False)
     path = plain.save(str(tmp_path / "old"))
     meta = json.load(open(os.path.join(path, "config.json")))
     for k in ("decoder_hidden", "decoder_layers"):
