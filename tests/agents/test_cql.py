@@ -164,9 +164,9 @@ def test_update_metrics_equal_critics_evaluated_by_hand():
         actions=rng.uniform(-1.5, 1.5, (B, 2)).astype(np.float32), rewards=rng.random(B).astype(np.float32),
         next_observations=rng.standard_normal((B, 3)).astype(np.float32),
         dones=np.zeros(B, np.float32), discount_sum=np.ones(B, np.float32)))
-    state = cql.init(jax.random.PRNGKey(3), cfg, cql.CQLHparams(action_scale=2.0))
+    state = jax.jit(cql.init, static_argnums=1)(jax.random.PRNGKey(3), cfg, cql.CQLHparams(action_scale=2.0))
     key = jax.random.PRNGKey(4)
-    _, m = cql.update(state, batch, key, cfg)
+    _, m = jax.jit(cql.update, static_argnums=3)(state, batch, key, cfg)
 
     actor, critic = cql.networks(cfg)
     _, _, k_rand, k_cur, k_nxt = jax.random.split(key, 5)

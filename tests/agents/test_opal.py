@@ -84,13 +84,13 @@ def test_update_reduces_loss_and_lr_is_a_traced_leaf():
     batch = _batch()
     states = jax.jit(jax.vmap(lambda k, lr: opal.init(k, CFG, opal.OPALHParams(lr=lr, beta=0.1))))(
         jax.random.split(jax.random.key(0), 2), jnp.asarray([0.0, 3e-3]))
+    before = jax.tree.map(np.asarray, states.params)  # the initial weights (no second init to compile)
     step = jax.jit(jax.vmap(lambda s, k: opal.update(s, batch, k, CFG)))
     first = None
     for i in range(60):
         states, m = step(states, jax.random.split(jax.random.key(i), 2))
         first = m["loss"] if first is None else first
-    before = jax.jit(jax.vmap(lambda k: opal.init(k, CFG)))(jax.random.split(jax.random.key(0), 2))
-    chex_equal = jax.tree.map(lambda a, b: np.array_equal(a[0], b[0]), states.params, before.params)
+    chex_equal = jax.tree.map(lambda a, b: np.array_equal(a[0], b[0]), states.params, before)
     assert all(jax.tree.leaves(chex_equal))  # lr = 0 leaves run 0 untouched
     assert float(m["loss"][1]) < float(first[1]) - 1.0  # lr 3e-3 run fits the batch
     assert int(states.step[1]) == 60

@@ -55,17 +55,22 @@ def test_kl_penalty_needs_gaussian_actor():
                              jnp.zeros((1, 2)), 1.0)
 
 
+def _prior_fn(obs):  # module level: both reward scales share one compiled update
+    return obs, 0.1 * obs
+
+
 @pytest.mark.parametrize("reward_scale", [1.0, 3.0])
 def test_kl_weight_enters_the_critic_target(reward_scale):
     """With a prior, Q regresses on scale*r - w*KL; check against the target computed by hand."""
     cfg = sac.SACConfig(obs_dim=2, action_dim=2, actor_hidden=(8,), critic_hidden=(8,), squash=False,
                         batch_size=4)
     hp = sac.SACHParams(kl_weight=2.0, critic_lr=0.0, actor_lr=0.0, alpha_lr=0.0, tau=0.0, reward_scale=reward_scale)
-    st = sac.init(jax.random.PRNGKey(0), cfg, hp)
-    prior_fn = lambda obs: (obs, 0.1 * obs)
+    st = jax.jit(sac.init, static_argnums=1)(jax.random.PRNGKey(0), cfg, hp)
+    prior_fn = _prior_fn
     batch = sac.Transition(obs=jnp.ones((4, 2)), action=jnp.zeros((4, 2)), reward=jnp.ones(4),
                            discount=jnp.zeros(4), terminal=jnp.ones(4), next_obs=jnp.ones((4, 2)))
-    _, m = sac.update(st, batch, jax.random.PRNGKey(1), cfg, prior_fn)
+    # jitted, as training runs it (op by op, the update compiles hundreds of small programs)
+    _, m = jax.jit(sac.update, static_argnums=(3, 4))(st, batch, jax.random.PRNGKey(1), cfg, prior_fn)
     dist = sac.policy_dist(cfg, st.actor_params, batch.obs)
     kl = sac.kl_to_prior(dist, *prior_fn(batch.obs))
     q = cfg.critic().apply(st.critic_params, batch.obs, batch.action)

@@ -120,7 +120,7 @@ def test_success_detection_on_a_real_rollout():
     first step within 0.5 of the goal (recomputed from the ball's xy), not before."""
     env = make_env("pointmaze-umaze")
     goal = jnp.asarray(env.maze.eval_goal_xy) + jnp.array([0.5, 0.5])
-    s0 = env.reset_to(jax.random.PRNGKey(0), goal + jnp.array([1.5, 0.0]), goal)
+    s0 = jax.jit(env.reset_to)(jax.random.PRNGKey(0), goal + jnp.array([1.5, 0.0]), goal)
 
     def f(s, _):
         s = env.step(s, jnp.array([-0.5, 0.0]))

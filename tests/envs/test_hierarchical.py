@@ -203,9 +203,10 @@ def test_hierarchical_policy_rollout_equals_stepping_by_hand(c):
     lenv = LatentActionWrapper(env, decode, c, GAMMA, params=0.1, latent_size=2)
     ls = lenv.reset(jax.random.PRNGKey(11))
     ls = ls.replace(obs=obs[0], data=obs[0])
+    latent_step = jax.jit(lenv.step)  # one jit for the loop (a new one per step compiles each time)
     for j in range(T // c):
         np.testing.assert_allclose(ls.obs, obs[j * c], rtol=1e-5, atol=1e-6)
-        ls = jax.jit(lenv.step)(ls, task_policy(2.0, ls.obs, None))
+        ls = latent_step(ls, task_policy(2.0, ls.obs, None))
 
 
 def test_hierarchical_policy_batched_carry():
