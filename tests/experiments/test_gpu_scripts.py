@@ -82,6 +82,7 @@ def test_good_plans_pass_the_checks_and_reach_setup(tmp_path, plan):
     ("offline_antmaze.sh", ("antmaze-medium-diverse",), "a=cql:60"),
     ("online_antmaze.sh", ("prims",), "sac:dense:60:--tag,x"),
     ("pretrain_stages.sh", ("antmaze-medium-diverse",), "1000:60"),
+    ("imitation_antmaze.sh", ("antmaze-medium-diverse", "prims"), "bc:x:60"),
 ])
 def test_an_unknown_integrator_exits_2_before_setup(tmp_path, script, args, plan):
     proc = run_plan(tmp_path, plan, script, args, INTEGRATOR="rk4")
@@ -143,6 +144,8 @@ elif cmd == ["pretrain"]:
         with open(os.path.join(run, name), "w") as f:
             json.dump({{"steps_done": 1000}}, f)
     open(os.path.join(run, "pretrain_train.csv"), "w").close()
+elif cmd == ["imitation"]:
+    print(f"[imitation] {{flag('--methods')}} success per seed [0.5, 0.5, 0.5, 0.5]")
 elif cmd == ["offline"]:
     env, name = flag("--env"), flag("--tag") if "--tag" in argv else flag("--method")
     res = os.path.join(flag("--results-dir"), env)
@@ -163,15 +166,18 @@ else:
 '''
 
 
-def run_recorded(tmp_path, plan: str, **env: str) -> tuple[subprocess.CompletedProcess, list[list[str]]]:
-    """Run offline_antmaze.sh in tmp_path (reused across calls, like a warm machine) with the
-    recorder for `python3` and a stub `nvidia-smi`; returns the process and the recorded argvs."""
+def run_recorded(tmp_path, plan: str, script: str = "offline_antmaze.sh",
+                 args: tuple[str, ...] = ("antmaze-medium-diverse",), **env: str
+                 ) -> tuple[subprocess.CompletedProcess, list[list[str]]]:
+    """Run a device script (offline_antmaze.sh unless named) in tmp_path (reused across calls,
+    like a warm machine) with the recorder for `python3` and a stub `nvidia-smi`; returns the
+    process and the recorded argvs."""
     if not (tmp_path / "experiments").exists():
         _install_scripts(tmp_path, {"python3": _RECORDER.format(python=sys.executable),
                                     "nvidia-smi": "#!/bin/sh\necho 'Stub GPU, 1 MiB'\n"})
     log = tmp_path / "calls.jsonl"
     log.unlink(missing_ok=True)
-    proc = subprocess.run(["bash", "experiments/gpu/offline_antmaze.sh", "antmaze-medium-diverse", plan], cwd=tmp_path,
+    proc = subprocess.run(["bash", f"experiments/gpu/{script}", *args, plan], cwd=tmp_path,
                           env=_script_env(tmp_path, **env, STUB_LOG=str(log)), capture_output=True, text=True, timeout=120)
     calls = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     return proc, calls
@@ -309,3 +315,45 @@ def test_rest_with_too_little_budget_left_is_skipped(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "cql: only" in proc.stdout and "not started" in proc.stdout
     assert not _offline_calls(calls)
+
+
+# ----------------------------------------------------------------------------- imitation_antmaze.sh
+@pytest.mark.parametrize("plan, prims, message", [
+    ("bc_opal,bc:x:60", "prims", "give bc_opal, bc or bc_pretrained, one method a run"),
+    ("iql:x:60", "prims", "give bc_opal, bc or bc_pretrained"),
+    ("bc_opal:x:60", "no/such/dir", "needs primitives: no/such/dir is not a folder"),
+    ("bc:a-b:60", "prims", "the suffix must be letters, digits or _"),
+    ("bc:x:sixty", "prims", "give the run's seconds"),
+    ("bc:x:0", "prims", "give the run's seconds"),
+])
+def test_imitation_bad_plans_exit_2_before_setup(tmp_path, plan, prims, message):
+    (tmp_path / "prims").mkdir(parents=True, exist_ok=True)
+    proc = run_plan(tmp_path, plan, "imitation_antmaze.sh", ("antmaze-medium-diverse", prims))
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert message in proc.stdout
+    assert "stub python3" not in proc.stdout
+    assert not (tmp_path / "out").exists()
+
+
+def test_imitation_plan_runs_each_method_with_its_flags_and_skips_what_does_not_fit(tmp_path):
+    """bc_opal gets the primitives and the 4th field's flags, the flat methods no primitives;
+    each run is tagged by its suffix; a run whose timeout does not fit in CALL_BUDGET is skipped."""
+    (tmp_path / "prims").mkdir()
+    plan = "bc_opal:gbest:100:--task-init,prior,--replan-every,1 bc_pretrained:gpre:90:--pretrain-bc-steps,20000 bc:big:500"
+    proc, calls = run_recorded(tmp_path, plan, "imitation_antmaze.sh", ("antmaze-large-diverse", "prims"),
+                               CALL_BUDGET="400")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    data = [c for c in calls if c[2:4] == ["data", "generate"]]
+    assert len(data) == 1 and _value(data[0], "--out") == "data/antmaze-large-diverse.hdf5"
+    il = [c for c in calls if c[:3] == ["-m", "opal_jax", "imitation"]]
+    assert [_value(c, "--methods") for c in il] == ["bc_opal", "bc_pretrained"]
+    opal, pre = il
+    assert _value(opal, "--primitives") == "prims" and "--primitives" not in pre
+    assert (_value(opal, "--task-init"), _value(opal, "--replan-every")) == ("prior", "1")
+    assert _value(pre, "--pretrain-bc-steps") == "20000" and "--task-init" not in pre
+    assert [_value(c, "--tag-suffix") for c in il] == ["_gbest", "_gpre"]
+    for c in il:
+        assert _value(c, "--env") == "antmaze-large-diverse" and _value(c, "--dataset") == "data/antmaze-large-diverse.hdf5"
+        assert (_value(c, "--seeds"), _value(c, "--num-demos"), _value(c, "--eval-episodes")) == ("0,1,2,3", "10", "100")
+    assert "bc big: 500 s do not fit in what is left of CALL_BUDGET=400: skipped" in proc.stdout
+    assert "il.tgz" in os.listdir(tmp_path / "out")
