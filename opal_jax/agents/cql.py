@@ -43,7 +43,7 @@ from opal_jax.agents.common import init_fn_with_hparams, transition_step_fn
 from opal_jax.data.relabel import Transitions
 from opal_jax.errors import ConfigError
 from opal_jax.nets.actors import GaussianActor, PolicyDist
-from opal_jax.nets.critics import QEnsemble
+from opal_jax.nets.critics import QEnsemble, ensemble_min
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,7 +191,7 @@ def shaped_rewards(hp, batch: Transitions) -> jnp.ndarray:
 
 
 def _q_min(critic, params, obs, act):
-    return jnp.min(critic.apply(params, obs, act), axis=0)
+    return ensemble_min(critic.apply(params, obs, act))
 
 
 def update(state: CQLState, batch: Transitions, key: jax.Array, cfg: CQLConfig) -> tuple[CQLState, dict]:

@@ -24,7 +24,7 @@ from opal_jax.agents.common import init_fn_with_hparams, transition_step_fn
 from opal_jax.data.relabel import Transitions
 from opal_jax.errors import ConfigError
 from opal_jax.nets.actors import GaussianActor
-from opal_jax.nets.critics import QEnsemble, VNetwork
+from opal_jax.nets.critics import QEnsemble, VNetwork, ensemble_min
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +120,7 @@ def update(state: IQLState, batch: Transitions, cfg: IQLConfig) -> tuple[IQLStat
         updates, opt_state = opt.update(grads, _with_lr(opt_state, lr), params)
         return optax.apply_updates(params, updates), opt_state
 
-    q_target = jnp.min(critic.apply(state.target_critic_params, obs, act), axis=0)
+    q_target = ensemble_min(critic.apply(state.target_critic_params, obs, act))
 
     def value_loss_fn(vp):
         v = value.apply(vp, obs)

@@ -34,7 +34,7 @@ from flax import struct
 
 from opal_jax.errors import ConfigError
 from opal_jax.nets.actors import GaussianActor, PolicyDist
-from opal_jax.nets.critics import QEnsemble
+from opal_jax.nets.critics import QEnsemble, ensemble_min
 from opal_jax.nets.distributions import gaussian_kl
 
 # prior_fn(obs) -> (mean, log_std) of rho(z | s), parameters closed over (frozen primitives).
@@ -191,7 +191,7 @@ def update(state: SACState, batch: Transition, key: jax.Array, cfg: SACConfig,
     # Critic: soft target with the current actor at s' and the minimum of the target twins.
     next_dist = actor.apply(state.actor_params, batch.next_obs)
     next_a, next_logp = next_dist.sample_and_log_prob(k_next)
-    next_q = critic.apply(state.target_critic_params, batch.next_obs, next_a).min(axis=0)
+    next_q = ensemble_min(critic.apply(state.target_critic_params, batch.next_obs, next_a))
     here = actor.apply(state.actor_params, batch.obs)
     reward, kl_data = penalised_reward(hp.reward_scale * batch.reward, here, prior_fn, batch.obs, hp.kl_weight)
     target = reward + batch.discount * (1.0 - batch.terminal) * (next_q - alpha * next_logp)
@@ -208,7 +208,7 @@ def update(state: SACState, batch: Transition, key: jax.Array, cfg: SACConfig,
     def actor_loss(params):
         dist = actor.apply(params, batch.obs)
         a, logp = dist.sample_and_log_prob(k_pi)
-        q_pi = critic.apply(critic_params, batch.obs, a).min(axis=0)
+        q_pi = ensemble_min(critic.apply(critic_params, batch.obs, a))
         _, kl = penalised_reward(jnp.zeros_like(logp), dist, prior_fn, batch.obs, hp.kl_weight)
         return jnp.mean(alpha * logp - q_pi + hp.kl_weight * kl), (logp, kl)
 

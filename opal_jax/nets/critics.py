@@ -2,16 +2,31 @@
 
 `QEnsemble` stacks `num_qs` independent MLPs with `nn.vmap` (separate parameters, one fused
 matmul per layer), returning shape `(num_qs, ...)`: twin Q for CQL/IQL is `num_qs=2`.
+`ensemble_min` takes the pessimistic minimum over its first axis.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
 
 from opal_jax.nets.mlp import MLP
+
+
+def ensemble_min(q: jnp.ndarray) -> jnp.ndarray:
+    """min over the ensemble axis (axis 0) of `QEnsemble`'s output, as pairwise `jnp.minimum`.
+
+    The same values as `jnp.min(q, axis=0)`, and the same gradient where the members differ or
+    two of them tie (each gets half), but no division: `jnp.min`'s gradient divides by the
+    number of members equal to the minimum, found by comparing each member with the min again.
+    (Three or more tied members split the gradient unevenly, 1/4, 1/4, 1/2 for three, where
+    `jnp.min` gives each 1/3; the twin critics here have two.)
+    Where a compiler evaluates the two sides differently (XLA:CPU at -O0 did, in the fused SAC
+    online step), no member compares equal and the gradient is 0/0 = NaN."""
+    return functools.reduce(jnp.minimum, list(q))
 
 
 class QNetwork(nn.Module):
