@@ -25,9 +25,12 @@ TEST_WORKERS ?= 2
 # the suite compiles far more than it runs: XLA:CPU's LLVM at -O1 (not the default -O2) took
 # tests/experiments/test_online.py::test_tiny_cli_run alone from 127 s to 104 s, and the whole
 # suite on 2 cores from 1007 s to 776 s (2026-12-20; that run's subprocess tests already had the
-# cheaper reset of e3c0196). O1 and O2 gave identical SAC+OPAL metrics (docs/notes/sharding.md).
+# cheaper reset of e3c0196). -O0 takes it from 884-942 s to 693 s (2026-12-25, this 2-core CPU,
+# 1 330 s of test time against 1 836 s). Until then -O0 failed four SAC tests with NaN: the
+# gradient of jnp.min over the twin critics divides by the count of members equal to the min, and
+# in the fused -O0 program none compared equal (0/0). nets.critics.ensemble_min has no division.
 # Training runs keep -O2.
-TEST_XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false --xla_backend_optimization_level=1
+TEST_XLA_FLAGS ?= --xla_cpu_multi_thread_eigen=false --xla_backend_optimization_level=0
 
 .PHONY: help install demo test lint data expert pretrain offline table curves imitation online bench clean clean-runs
 

@@ -197,8 +197,8 @@ REAL_TOL = dict(rtol=2e-4, atol=2e-5)  # Adam divides by sqrt(v): reduction-orde
 
 def assert_trees_close(a, b, **tol):
     """Leaf by leaf within `tol`, and finite: assert_allclose counts NaN == NaN, and this file
-    runs at --xla_backend_optimization_level=0, where XLA:CPU has given NaN that the default
-    level and op-by-op execution do not (docs/notes/sharding.md)."""
+    runs at --xla_backend_optimization_level=0, where a 0/0 in jnp.min's gradient once gave NaN
+    that the default level and op-by-op execution did not (docs/notes/sharding.md)."""
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         x, y = np.asarray(x), np.asarray(y)
         if np.issubdtype(x.dtype, np.floating):
