@@ -24,11 +24,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import re
 import shlex
+import shutil
 import time
+import zipfile
 from typing import Any
 
 import jax
@@ -41,7 +44,7 @@ from opal_jax.agents import bc
 from opal_jax.envs.plots import plot_visitation
 from opal_jax.envs.registry import default_dataset_path, integrator_label
 from opal_jax.errors import ConfigError
-from opal_jax.train.logging import utc_now, write_json
+from opal_jax.train.logging import json_ready, utc_now, write_json
 
 # --------------------------------------------------------------------------- shared helpers
 
@@ -536,13 +539,19 @@ class ImitationConfig(DataAndPrimitivesConfig):
     """Progress bars."""
     resume: bool = True
     """Skip a method whose results file is already there, written with these same settings (its
-    `config`, `methods`, `progress`, `resume` and `run_dir` aside) by a run whose record is in
-    `run_dir`: a run cut off after a method picks up at the next one. `--no-resume` runs every
-    method again."""
+    `config`, `methods`, `progress`, `resume`, `run_dir` and `checkpoint_every` aside) by a run
+    whose record is in `run_dir`: a run cut off after a method picks up at the next one, and one
+    cut off inside a method at the method's last checkpoint. `--no-resume` runs every method
+    again from scratch, on demos collected again."""
     run_dir: str = "runs/imitation"
     """Each finished method leaves a record here (<run_dir>/<env>/<results tag>.json: the results
     file and its date). A results file without one (a fresh clone's tracked files, runs/ deleted)
-    is not a finished run: the method runs again."""
+    is not a finished run: the method runs again. A method's training phases checkpoint under
+    <run_dir>/<env>/<results tag>/ and the demos are kept in <run_dir>/<env>/demos/, so a run cut
+    off inside a method resumes at its last checkpoint, on the same demos."""
+    checkpoint_every: int = 1_000
+    """Updates between checkpoints of each training phase (BC pre-training, task pre-training,
+    BC on the demos; 0: at each phase's end only). The phases' chunks are at most this long."""
 
     def __post_init__(self):
         if not re.fullmatch(r"[A-Za-z0-9_.-]*", self.tag_suffix):
@@ -559,7 +568,7 @@ class ImitationConfig(DataAndPrimitivesConfig):
         if self.num_demos < 1:
             raise ConfigError(f"--num-demos must be >= 1, got {self.num_demos}")
         for name in ("obs_noise", "demo_extend", "task_pretrain_steps", "task_pretrain_windows", "prior_radius",
-                     "z_clip", "replan_every"):
+                     "z_clip", "replan_every", "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
 
@@ -587,7 +596,9 @@ def _sampled_note(evals: dict) -> str:
     return f", sampled {evals['final_success_sampled']}" if "final_success_sampled" in evals else ""
 
 
-_RESUME_IGNORES = ("methods", "progress", "resume", "run_dir")
+_RESUME_IGNORES = ("methods", "progress", "resume", "run_dir", "checkpoint_every")
+# what the demos depend on: a stored collection with these settings is the run's demos
+_DEMO_SETTINGS = ("env", "integrator", "num_demos", "demo_noise", "demo_extend", "demo_seed")
 
 
 def _record_path(cfg: ImitationConfig, tag: str) -> str:
@@ -597,8 +608,8 @@ def _record_path(cfg: ImitationConfig, tag: str) -> str:
 def finished_result(cfg: ImitationConfig, method: str) -> str | None:
     """The results file of `method` if it exists, was written with `cfg`'s settings (those in
     `_RESUME_IGNORES` aside) and `cfg.run_dir` records that very file (its path and date), else
-    None. Imitation keeps no checkpoints; the record is what tells a finished run from a results
-    file that came some other way (a fresh clone's tracked files)."""
+    None. The record is what tells a finished run from a results file that came some other way
+    (a fresh clone's tracked files)."""
     from experiments.offline import stored_result
 
     tag = result_tag(method, cfg.tag_suffix)
@@ -624,6 +635,61 @@ def _write_finished(cfg: ImitationConfig, env_id: str, tag: str, payload: dict) 
     with open(record, "w") as f:
         json.dump({"results": os.path.abspath(path), "date": date}, f, indent=1)
     return path
+
+
+def _settings(cfg: ImitationConfig) -> dict:
+    return {k: v for k, v in json_ready(dataclasses.asdict(cfg)).items() if k not in _RESUME_IGNORES}
+
+
+def method_dir(cfg: ImitationConfig, tag: str, demo_lengths: list[int]) -> str:
+    """<run_dir>/<env>/<tag>/: one sub-directory of checkpoints and logs per training phase, and
+    settings.json (the settings, --checkpoint-every and the demos' lengths). Emptied first
+    unless it holds a run of those same settings and demos, and cfg.resume."""
+    path = os.path.join(cfg.run_dir, dataset_env_name(cfg.env), tag)
+    meta = os.path.join(path, "settings.json")
+    want = {**_settings(cfg), "checkpoint_every": cfg.checkpoint_every, "demo_lengths": list(demo_lengths)}
+    try:
+        with open(meta) as f:
+            same = json.load(f) == want
+    except (OSError, ValueError):
+        same = False
+    if os.path.isdir(path) and not (same and cfg.resume):
+        shutil.rmtree(path)
+    os.makedirs(path, exist_ok=True)
+    if not same:
+        write_json(meta, want)
+    return path
+
+
+def demos_path(cfg: ImitationConfig, integrator: str | None) -> str:
+    """<run_dir>/<env>/demos/<digest of the demo settings>.npz."""
+    settings = {k: getattr(cfg, k) for k in _DEMO_SETTINGS} | {"integrator": integrator}
+    digest = hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    return os.path.join(cfg.run_dir, dataset_env_name(cfg.env), "demos", f"{digest}.npz")
+
+
+def save_demos(path: str, demos: list[dict], expert_rate: float) -> None:
+    """The episodes (each's arrays as ep<i>/<key>) and the expert's success rate, written to a
+    temporary file and renamed, so a cut-off write leaves no torn file."""
+    arrays = {f"ep{i}/{k}": v for i, d in enumerate(demos) for k, v in d.items()}
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, expert_rate=np.float64(expert_rate), num=np.int64(len(demos)), **arrays)
+    os.replace(tmp, path)
+
+
+def load_demos(path: str) -> tuple[list[dict], float] | None:
+    """save_demos' (episodes, expert success rate), or None if the file is missing or unreadable."""
+    try:
+        with np.load(path) as f:
+            eps = [{} for _ in range(int(f["num"]))]
+            for name in f.files:
+                if name.startswith("ep"):
+                    i, k = name[2:].split("/", 1)
+                    eps[int(i)][k] = f[name]
+            return eps, float(f["expert_rate"])
+    except (OSError, ValueError, KeyError, IndexError, EOFError, zipfile.BadZipFile):
+        return None
 
 
 def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
@@ -655,10 +721,19 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
     env = cached_env(spec.env_name, integrator=integrator)
     t_start = time.time()
 
-    controller, cparams = make_controller(spec.env_name)
-    demos, expert_rate = collect_demos(env, controller, cparams, get_planner(spec.maze), cfg.num_demos,
-                                       jax.random.PRNGKey(cfg.demo_seed), action_noise=cfg.demo_noise,
-                                       extend=cfg.demo_extend)
+    # the demos of an earlier call with these demo settings, so a resumed phase goes on with the
+    # demos it started on (MJX on a GPU is not bit-reproducible: a new collection would differ)
+    dpath = demos_path(cfg, integrator)
+    stored = load_demos(dpath) if cfg.resume else None
+    if stored is None:
+        controller, cparams = make_controller(spec.env_name)
+        demos, expert_rate = collect_demos(env, controller, cparams, get_planner(spec.maze), cfg.num_demos,
+                                           jax.random.PRNGKey(cfg.demo_seed), action_noise=cfg.demo_noise,
+                                           extend=cfg.demo_extend)
+        save_demos(dpath, demos, expert_rate)
+    else:
+        demos, expert_rate = stored
+        print(f"[imitation] demos read from {dpath} (collected by an earlier call with these demo settings)")
     demo_ds = Dataset.from_episodes(demos, source=f"<{cfg.num_demos} expert demos>")
     lengths = [len(d["observations"]) for d in demos]
     print(f"[imitation] {len(demos)} demos, lengths {lengths}, expert success {expert_rate:.2f}")
@@ -692,12 +767,19 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         return out
 
     def log_every(n):
-        return max(1, min(500, n))
+        return max(1, min(500, n, cfg.checkpoint_every or n))
+
+    def phase(n, desc, method_path, name):
+        """TrainConfig and run dir of one training phase: it checkpoints every
+        cfg.checkpoint_every updates under method_path/name and resumes from there."""
+        return (TrainConfig(n, log_every(n), checkpoint_every=cfg.checkpoint_every, progress=cfg.progress,
+                            desc=desc), os.path.join(method_path, name))
 
     common = {"env": env_id, "seeds": seeds, "eval_episodes": cfg.eval_episodes,
               "command": "python -m opal_jax imitation " + " ".join(shlex.quote(a) for a in (argv or [])), "num_demos": cfg.num_demos, "demo_lengths": lengths,
               "expert_success": expert_rate, "config": dataclasses.asdict(cfg), "device": device_name(),
-              "integrator": integrator_label(cfg.env, integrator)}
+              "integrator": integrator_label(cfg.env, integrator), "demos_file": os.path.abspath(dpath),
+              "demos_reused": stored is not None}
     demo_data = {"x": jnp.asarray(demo_ds.observations), "y": jnp.asarray(demo_ds.actions)}
     x_noise = (jnp.asarray(cfg.obs_noise * demo_ds.observations.std(axis=0), jnp.float32)
                if cfg.obs_noise > 0 else None)
@@ -717,6 +799,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         net, init_fn, step_fn = make_bc_opal(prim, cfg.policy_hidden, cfg.lr, cfg.decoder_lr, cfg.batch_size,
                                              cfg.finetune_steps, x_noise, from_prior=cfg.task_init == "prior")
         state, pretrained_on = None, 0
+        tag = result_tag("bc_opal", cfg.tag_suffix)
+        mdir = method_dir(cfg, tag, lengths)
         if cfg.task_pretrain_steps > 0:
             from opal_jax.data.relabel import label_windows
 
@@ -725,13 +809,13 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             print(f"[imitation] task-policy pretraining on {pretrained_on} encoder-labelled dataset windows")
             _, pre_init, pre_step = make_bc(prim.config.obs_dim, prim.latent_dim, cfg.policy_hidden, cfg.lr,
                                             cfg.batch_size)
-            pre = train(pre_init, pre_step, {"x": jnp.asarray(s0), "y": jnp.asarray(z_ds)},
-                        TrainConfig(cfg.task_pretrain_steps, log_every(cfg.task_pretrain_steps),
-                                    progress=cfg.progress, desc="task pretrain"), seeds).state
+            tcfg, tdir = phase(cfg.task_pretrain_steps, "task pretrain", mdir, "task_pretrain")
+            pre = train(pre_init, pre_step, {"x": jnp.asarray(s0), "y": jnp.asarray(z_ds)}, tcfg, seeds,
+                        run_dir=tdir).state
             # then the demos with a fresh optimiser, as bc_pretrained does
             state = jax.vmap(lambda t: bc_opal_state(prim, bc.init_params(t.params, cfg.lr), cfg.decoder_lr))(pre)
-        res = train(init_fn, step_fn, data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
-                                                          progress=cfg.progress, desc="bc_opal"), seeds, state=state)
+        tcfg, tdir = phase(cfg.bc_steps, "bc_opal", mdir, "bc")
+        res = train(init_fn, step_fn, data, tcfg, seeds, state=state, run_dir=tdir)
         # the policy's primitive params are the (per-seed) fine-tuned decoder; the rest of prim is shared
         decode_fn = lambda dec, obs, zz, k: P.decode(P.with_decoder_params(prim, dec), obs, zz)
 
@@ -743,7 +827,6 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
 
             return hierarchical_policy(task_fn, decode_fn, cfg.replan_every or c)
 
-        tag = result_tag("bc_opal", cfg.tag_suffix)
         evals = evaluate_all(tag, policy_of, HierarchicalParams(res.state.task.params, res.state.decoder),
                              init_carry=policy_of(False).init(prim.latent_dim))
         rates = evals["final_success"]
@@ -758,6 +841,8 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
         if method not in methods:
             continue
         t0 = time.time()
+        tag = result_tag(method, cfg.tag_suffix)
+        mdir = method_dir(cfg, tag, lengths)
         net, init_fn, step_fn = make_bc(demo_ds.obs_dim, demo_ds.action_dim, cfg.policy_hidden, cfg.lr,
                                         cfg.batch_size, x_noise)
         state = None
@@ -765,13 +850,12 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
             ds = dataset()
             full = {"x": jnp.asarray(ds.observations), "y": jnp.asarray(ds.actions)}
             _, _, pre_step = make_bc(demo_ds.obs_dim, demo_ds.action_dim, cfg.policy_hidden, cfg.lr, cfg.batch_size)
-            state = train(init_fn, pre_step, full, TrainConfig(cfg.pretrain_bc_steps, log_every(cfg.pretrain_bc_steps),
-                                                              progress=cfg.progress, desc="bc pretrain"), seeds).state
+            tcfg, tdir = phase(cfg.pretrain_bc_steps, "bc pretrain", mdir, "pretrain")
+            state = train(init_fn, pre_step, full, tcfg, seeds, run_dir=tdir).state
             # a fresh optimiser for the demo phase, as a separate fine-tuning run would have
             state = jax.vmap(lambda s: bc.init_params(s.params, cfg.lr))(state)
-        res = train(init_fn, step_fn, demo_data, TrainConfig(cfg.bc_steps, log_every(cfg.bc_steps),
-                                                               progress=cfg.progress, desc=method), seeds, state=state)
-        tag = result_tag(method, cfg.tag_suffix)
+        tcfg, tdir = phase(cfg.bc_steps, method, mdir, "bc")
+        res = train(init_fn, step_fn, demo_data, tcfg, seeds, state=state, run_dir=tdir)
         evals = evaluate_all(tag, functools.partial(_bc_policy, net), res.state.params)
         rates = evals["final_success"]
         written[method] = _write_finished(cfg, env_id, tag, {

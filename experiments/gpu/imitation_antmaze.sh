@@ -6,7 +6,11 @@
 # runs/gpu/il/<ENV>/il_<method>_<suffix>.json. PRIMITIVES is the primitives folder bc_opal uses
 # (from pretrain_stages.sh on the same warm machine, e.g. runs/gpu/stages/opal_u163000/primitives,
 # or carried in); any word when the plan has no bc_opal. seconds: the run's timeout (`imitation`
-# has no time limit of its own: a run cut off writes nothing). An optional 4th field is more
+# has no time limit of its own). A run cut off writes no results but keeps its demos and its
+# checkpoints (runs/imitation, every 1 000 updates of each phase): the same plan again on the warm
+# machine resumes it there, on the same demos. Runs of a call with the same demo settings (all
+# but --demo-extend in the plan below) share one collection of demos (runs/imitation/<ENV>/demos;
+# before 2026-12-25's checkpointing each run drew its own). An optional 4th field is more
 # `imitation` arguments, commas for spaces, e.g. "bc_opal:best:120:--task-init,prior,--replan-every,1"
 # or "bc_pretrained:pre:85:--pretrain-bc-steps,20000". A run whose timeout no longer fits in
 # CALL_BUDGET (default 575 s from the call's start) is skipped. The dataset (bc_pretrained's

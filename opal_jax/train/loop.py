@@ -36,7 +36,7 @@ import numpy as np
 
 from opal_jax.errors import CheckpointError, ConfigError
 from opal_jax.train import sharding
-from opal_jax.train.logging import MetricsLogger
+from opal_jax.train.logging import MetricsLogger, json_ready
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,7 +257,7 @@ def check_settings(run_dir: str, settings: dict, *, name: str = "settings.json",
     """Record an experiment's training settings in `run_dir/<name>` on its first call; on later
     calls, raise ConfigError naming every setting that differs (a run dir resumes only the run it
     was started as). Values JSON cannot hold are compared as their str; `hint` ends the error message."""
-    settings = json.loads(json.dumps(settings, default=str))  # tuples -> lists, as read back
+    settings = json_ready(settings)  # tuples -> lists, as read back
     path = os.path.join(run_dir, name)
     if os.path.exists(path):
         with open(path) as f:

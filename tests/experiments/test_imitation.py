@@ -305,3 +305,81 @@ def test_default_dataset_is_the_one_of_the_integrator_asked_for(tmp_path, monkey
     assert len(imitation.load_dataset_for(env, None, integrator="RK4")) == 30
     assert len(imitation.load_dataset_for(env, None)) == 20
     assert imitation.ImitationConfig(env=env, integrator="RK4").physics(env) == "RK4"
+
+
+@pytest.mark.slow
+def test_a_run_cut_inside_a_phase_resumes_from_its_checkpoint_on_the_same_demos(tmp_path, monkeypatch, capsys):
+    """BC cut by an interrupt after its checkpoint at 20 of 40 updates: the same command resumes
+    at 20 with the demos stored by the cut call, and logs the losses of an uncut run bit for bit;
+    another setting empties the method's run dir, --no-resume collects the demos again."""
+    from opal_jax.train import loop
+
+    def argv(name, *extra):
+        return ["--env", "pointmaze-umaze", "--num-demos", "2", "--seeds", "0,1", "--methods", "bc",
+                "--dataset", str(tmp_path / "none.hdf5"), "--policy-hidden", "16", "16", "--bc-steps", "40",
+                "--checkpoint-every", "10", "--batch-size", "32", "--eval-episodes", "2", "--eval-horizon", "30",
+                "--out", str(tmp_path / name / "results"), "--run-dir", str(tmp_path / name / "runs"), "--no-progress",
+                *extra]
+
+    def losses(name):  # the BC phase's CSV: step, run and the metrics, one row per (step, run)
+        return (tmp_path / name / "runs" / "pointmaze-umaze-diverse" / "il_bc" / "bc" / "bc.csv").read_text()
+
+    def result(name):
+        return json.loads((tmp_path / name / "results" / "pointmaze-umaze-diverse" / "il_bc.json").read_text())
+
+    assert imitation.main(argv("uncut")) == 0
+    save = loop.Checkpointer.save
+
+    def save_then_stop(self, step, state):
+        save(self, step, state)
+        if step == 20:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop.Checkpointer, "save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        imitation.main(argv("cut"))
+    monkeypatch.undo()
+    demos = list((tmp_path / "cut" / "runs" / "pointmaze-umaze-diverse" / "demos").glob("*.npz"))
+    assert len(demos) == 1
+    assert [int(r.split(",")[0]) for r in losses("cut").splitlines()[1:]] == [10, 10, 20, 20]
+    assert not (tmp_path / "cut" / "results" / "pointmaze-umaze-diverse" / "il_bc.json").exists()
+    capsys.readouterr()
+    assert imitation.main(argv("cut")) == 0
+    assert "demos read from" in capsys.readouterr().out
+    assert losses("cut") == losses("uncut")
+    cut, uncut = result("cut"), result("uncut")
+    assert cut["demos_reused"] and not uncut["demos_reused"]
+    assert cut["demo_lengths"] == uncut["demo_lengths"] and cut["final_success"] == uncut["final_success"]
+    # another setting: the method's checkpoints are not resumed (a fresh 20-update run)
+    assert imitation.main([*argv("cut"), "--bc-steps", "20"]) == 0
+    assert [int(r.split(",")[0]) for r in losses("cut").splitlines()[1:]] == [10, 10, 20, 20]
+    assert result("cut")["config"]["bc_steps"] == 20
+    capsys.readouterr()
+    assert imitation.main([*argv("cut"), "--no-resume"]) == 0
+    assert "demos read from" not in capsys.readouterr().out and not result("cut")["demos_reused"]
+    assert losses("cut") == losses("uncut")  # trained again from scratch: the same 40 updates
+
+
+def test_stored_demos_round_trip_and_a_torn_file_reads_as_none(tmp_path):
+    rng = np.random.default_rng(0)
+    demos = [{"observations": rng.normal(size=(t, 4)).astype(np.float32), "actions": rng.normal(size=(t, 2)),
+              "terminals": np.arange(t) == t - 1} for t in (3, 12, 5)]
+    path = str(tmp_path / "d" / "demos.npz")
+    imitation.save_demos(path, demos, 0.75)
+    back, rate = imitation.load_demos(path)
+    assert rate == 0.75 and len(back) == 3
+    for a, b in zip(demos, back, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+            assert a[k].dtype == b[k].dtype
+    assert os.listdir(tmp_path / "d") == ["demos.npz"]  # no temporary file left
+    with open(path, "r+b") as f:
+        f.truncate(100)
+    assert imitation.load_demos(path) is None
+    assert imitation.load_demos(str(tmp_path / "missing.npz")) is None
+    cfg = imitation.ImitationConfig(env="pointmaze-umaze", run_dir=str(tmp_path))
+    p = imitation.demos_path(cfg, None)
+    assert p == imitation.demos_path(dataclasses.replace(cfg, bc_steps=1, methods="bc"), None)  # not demo settings
+    assert p != imitation.demos_path(dataclasses.replace(cfg, demo_extend=3), None)
+    assert p != imitation.demos_path(cfg, "RK4")
