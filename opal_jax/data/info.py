@@ -149,9 +149,9 @@ def main(argv: list[str] | None = None) -> int:
         for w in caught:  # loader notes (inferred time-outs, missing rewards) without a traceback line
             print(f"warning: {w.message}", file=sys.stderr)
         summary = summarize(dataset, cfg.c, cfg.bins)
-    except OpalError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except OpalError as err:  # the one-line form and exit code of every command (opal_jax/cli.py)
+        print(f"data info: {type(err).__name__}: {err}", file=sys.stderr)
+        return 2
     print(json.dumps(summary, indent=1) if cfg.json else format_summary(summary))
     return 0
 

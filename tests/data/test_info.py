@@ -55,8 +55,9 @@ def test_cli_json_and_errors(tmp_path, capsys):
     assert cli.main(["data", "info", path, "--c", "3", "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["windows"] == 4 + 7 + 3 and s["c"] == 3
-    assert cli.main(["data", "info", str(tmp_path / "nope.hdf5")]) == 1
-    assert "no such file" in capsys.readouterr().err
+    assert cli.main(["data", "info", str(tmp_path / "nope.hdf5")]) == 2  # as every command's bad input
+    err = capsys.readouterr().err
+    assert err.startswith("data info: DatasetError: ") and "no such file" in err and len(err.splitlines()) == 1
 
 
 def test_python_m_opal_jax_data_info(tmp_path):
