@@ -598,7 +598,8 @@ def _sampled_note(evals: dict) -> str:
 
 _RESUME_IGNORES = ("methods", "progress", "resume", "run_dir", "checkpoint_every")
 # what the demos depend on: a stored collection with these settings is the run's demos
-_DEMO_SETTINGS = ("env", "integrator", "num_demos", "demo_noise", "demo_extend", "demo_seed")
+# (and the integrator the run resolved, which demos_path adds)
+_DEMO_SETTINGS = ("env", "num_demos", "demo_noise", "demo_extend", "demo_seed")
 
 
 def _record_path(cfg: ImitationConfig, tag: str) -> str:
@@ -650,13 +651,12 @@ def method_dir(cfg: ImitationConfig, tag: str, demo_lengths: list[int]) -> str:
     want = {**_settings(cfg), "checkpoint_every": cfg.checkpoint_every, "demo_lengths": list(demo_lengths)}
     try:
         with open(meta) as f:
-            same = json.load(f) == want
+            keep = cfg.resume and json.load(f) == want
     except (OSError, ValueError):
-        same = False
-    if os.path.isdir(path) and not (same and cfg.resume):
-        shutil.rmtree(path)
-    os.makedirs(path, exist_ok=True)
-    if not same:
+        keep = False
+    if not keep:  # another run's (or --no-resume): start the method afresh, and record this one
+        shutil.rmtree(path, ignore_errors=True)
+        os.makedirs(path)
         write_json(meta, want)
     return path
 
@@ -674,8 +674,13 @@ def save_demos(path: str, demos: list[dict], expert_rate: float) -> None:
     arrays = {f"ep{i}/{k}": v for i, d in enumerate(demos) for k, v in d.items()}
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp.npz"
-    np.savez(tmp, expert_rate=np.float64(expert_rate), num=np.int64(len(demos)), **arrays)
-    os.replace(tmp, path)
+    try:
+        np.savez(tmp, expert_rate=np.float64(expert_rate), num=np.int64(len(demos)), **arrays)
+        os.replace(tmp, path)
+    except BaseException:  # as data.writers.write_d4rl: no temporary file left behind
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def load_demos(path: str) -> tuple[list[dict], float] | None:

@@ -358,6 +358,9 @@ def test_a_run_cut_inside_a_phase_resumes_from_its_checkpoint_on_the_same_demos(
     assert imitation.main([*argv("cut"), "--no-resume"]) == 0
     assert "demos read from" not in capsys.readouterr().out and not result("cut")["demos_reused"]
     assert losses("cut") == losses("uncut")  # trained again from scratch: the same 40 updates
+    # and recorded again, so a later call resumes this run rather than discarding it
+    meta = tmp_path / "cut" / "runs" / "pointmaze-umaze-diverse" / "il_bc" / "settings.json"
+    assert json.loads(meta.read_text())["bc_steps"] == 40
 
 
 def test_stored_demos_round_trip_and_a_torn_file_reads_as_none(tmp_path):
