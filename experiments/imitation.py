@@ -642,13 +642,16 @@ def _settings(cfg: ImitationConfig) -> dict:
     return {k: v for k, v in json_ready(dataclasses.asdict(cfg)).items() if k not in _RESUME_IGNORES}
 
 
-def method_dir(cfg: ImitationConfig, tag: str, demo_lengths: list[int]) -> str:
+def method_dir(cfg: ImitationConfig, tag: str, demo_lengths: list[int], prim=None) -> str:
     """<run_dir>/<env>/<tag>/: one sub-directory of checkpoints and logs per training phase, and
-    settings.json (the settings, --checkpoint-every and the demos' lengths). Emptied first
-    unless it holds a run of those same settings and demos, and cfg.resume."""
+    settings.json (the settings, --checkpoint-every, the demos' lengths and, with `prim`, its
+    fingerprint: the --primitives path may hold other weights by now). Emptied first unless it
+    holds a run of those same settings, demos and primitives, and cfg.resume."""
     path = os.path.join(cfg.run_dir, dataset_env_name(cfg.env), tag)
     meta = os.path.join(path, "settings.json")
     want = {**_settings(cfg), "checkpoint_every": cfg.checkpoint_every, "demo_lengths": list(demo_lengths)}
+    if prim is not None:
+        want["primitives_fingerprint"] = prim.fingerprint()
     try:
         with open(meta) as f:
             keep = cfg.resume and json.load(f) == want
@@ -805,7 +808,7 @@ def run(cfg: ImitationConfig, argv: list[str] | None = None) -> dict[str, str]:
                                              cfg.finetune_steps, x_noise, from_prior=cfg.task_init == "prior")
         state, pretrained_on = None, 0
         tag = result_tag("bc_opal", cfg.tag_suffix)
-        mdir = method_dir(cfg, tag, lengths)
+        mdir = method_dir(cfg, tag, lengths, prim)
         if cfg.task_pretrain_steps > 0:
             from opal_jax.data.relabel import label_windows
 

@@ -449,20 +449,32 @@ def shared_primitives(cfg: OfflineConfig) -> bool:
     return bool(cfg.primitives) and os.path.exists(os.path.join(cfg.primitives, "config.json"))
 
 
+def primitive_paths(cfg: OfflineConfig) -> list[str]:
+    """The saved primitives --primitives names: one shared set, or one per seed of a pretraining run dir."""
+    if shared_primitives(cfg):
+        return [cfg.primitives]
+    paths = [os.path.join(cfg.primitives, "primitives", f"seed_{s}") for s in cfg.seeds]
+    for s, path in zip(cfg.seeds, paths, strict=True):
+        if not os.path.exists(path):
+            raise ConfigError(f"--primitives {cfg.primitives}: no saved primitives for seed {s} ({path})")
+    return paths
+
+
+def check_primitives(run_dir: str, fingerprints: list[str]) -> None:
+    """Record the primitives' fingerprints in run_dir/primitives.json, or refuse a run dir started
+    on other primitives (the same --primitives path can hold other weights by now)."""
+    from opal_jax.train.loop import check_settings
+
+    check_settings(run_dir, {"primitives": list(fingerprints)}, name="primitives.json",
+                   hint=f"use another --tag or --run-dir, or delete {run_dir} to start it again")
+
+
 def get_primitives(cfg: OfflineConfig, ds, run_dir: str) -> list:
     """One Primitives per seed (or a single shared one when --primitives names one)."""
     from opal_jax.primitives import Primitives
 
     if cfg.primitives:
-        if shared_primitives(cfg):
-            prims = [Primitives.load(cfg.primitives)]
-        else:
-            prims = []
-            for s in cfg.seeds:
-                path = os.path.join(cfg.primitives, "primitives", f"seed_{s}")
-                if not os.path.exists(path):
-                    raise ConfigError(f"--primitives {cfg.primitives}: no saved primitives for seed {s} ({path})")
-                prims.append(Primitives.load(path))
+        prims = [Primitives.load(path) for path in primitive_paths(cfg)]
         for p in prims:
             if p.config.c != cfg.c or p.config.latent_dim != cfg.latent_dim:
                 raise ConfigError(f"--primitives {cfg.primitives} have c={p.config.c}, dim z={p.config.latent_dim}; "
@@ -476,7 +488,9 @@ def get_primitives(cfg: OfflineConfig, ds, run_dir: str) -> list:
                         eval_every=0, checkpoint_every=max(cfg.pretrain_updates // 2, 1), plots=False,
                         progress=cfg.progress, devices=str(cfg.devices))
     out = pretrain(ds, pc, seeds=list(cfg.seeds), run_dir=os.path.join(run_dir, "pretrain"))
-    return out if isinstance(out, list) else [out]
+    prims = out if isinstance(out, list) else [out]
+    check_primitives(run_dir, [p.fingerprint() for p in prims])
+    return prims
 
 
 @struct.dataclass
@@ -863,6 +877,10 @@ def run(cfg: OfflineConfig, argv: list[str] | None = None, data: tuple | None = 
     check_settings(run_dir, {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING},
                    name="offline_settings.json", hint=f"use another --tag or --run-dir, or delete {run_dir} "
                    "to start it again")
+    if is_hierarchical(cfg.method) and cfg.primitives:  # before finished_run: other weights are another run
+        from opal_jax.primitives import Primitives
+
+        check_primitives(run_dir, [Primitives.file_fingerprint(path) for path in primitive_paths(cfg)])
     finished = finished_run(cfg)
     if finished:
         for path, payload in finished:

@@ -302,10 +302,12 @@ def method_run_dir(cfg: OnlineExpConfig, method: str) -> str:
     return os.path.join(root, cfg.result_name(method))
 
 
-def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tuple[str, bool]:
+def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None) -> tuple[str, bool]:
     """(the method's run dir, whether it holds a checkpoint to resume from). The dir records the
-    training settings it was started with (`online_settings.json`); another command under the
-    same name is refused rather than resumed (`--no-resume` deletes the dir first)."""
+    training settings it was started with (`online_settings.json`) and, for sac_opal, the
+    fingerprint of its primitives (`primitives.json`: the --primitives path can hold other
+    weights by now); another command under the same name is refused rather than resumed
+    (`--no-resume` deletes the dir first)."""
     from opal_jax.train.loop import check_settings, saved_steps
 
     run_dir = method_run_dir(cfg, method)
@@ -313,9 +315,27 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int]) -> tupl
         shutil.rmtree(run_dir)
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING}
     settings.update(method=method, seeds=list(seeds))
-    check_settings(run_dir, settings, name="online_settings.json",
-                   hint="use another --tag or --run-dir, or --no-resume to start it again")
+    hint = "use another --tag or --run-dir, or --no-resume to start it again"
+    check_settings(run_dir, settings, name="online_settings.json", hint=hint)
+    if prim is not None:
+        check_settings(run_dir, {"primitives": prim.fingerprint()}, name="primitives.json", hint=hint)
     return run_dir, bool(saved_steps(run_dir))  # run_dir/checkpoints: what train() resumes from
+
+
+def same_primitives(cfg: OnlineExpConfig, method: str, run_dir: str) -> bool:
+    """Whether sac_opal's run dir was trained on the primitives now saved at --primitives (its
+    `primitives.json` against their files); True for the flat methods. A run dir without the
+    record (an older version's) counts as other primitives."""
+    from opal_jax.envs.registry import parse_name
+    from opal_jax.primitives import Primitives
+
+    if method != "sac_opal":
+        return True
+    path, record = cfg.primitive_settings(parse_name(cfg.env).dataset_name).path, os.path.join(run_dir, "primitives.json")
+    if not (os.path.exists(os.path.join(path, "config.json")) and os.path.exists(record)):
+        return False
+    with open(record) as f:
+        return json.load(f).get("primitives") == Primitives.file_fingerprint(path)
 
 
 def finished_run(cfg: OnlineExpConfig, method: str) -> dict | None:
@@ -330,7 +350,7 @@ def finished_run(cfg: OnlineExpConfig, method: str) -> dict | None:
     if not cfg.resume:
         return None
     run_dir = method_run_dir(cfg, method)
-    if not saved_steps(run_dir):
+    if not saved_steps(run_dir) or not same_primitives(cfg, method, run_dir):
         return None
     return stored_result(result_path(cfg.out, parse_name(cfg.env).dataset_name, cfg.result_name(method)),
                          dataclasses.asdict(cfg), _NOT_RESULTS,
@@ -363,7 +383,7 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
     t0 = time.time()
     init_fn, step_fn, data, sac_cfg, iterations = build(cfg, method, prim)
     eval_env = cached_env(parse_name(cfg.env).env_name, reward_type=cfg.reward, integrator=cfg.physics(cfg.env))
-    run_dir, resuming = prepare_run_dir(cfg, method, seeds)
+    run_dir, resuming = prepare_run_dir(cfg, method, seeds, prim if method == "sac_opal" else None)
     state = None
     if method == "sac_bc" and not resuming:  # a resumed run restores its actor from the checkpoint
         actor = bc_actor_params(cfg, sac_cfg, seeds, dataset_fn())

@@ -17,12 +17,14 @@ SAC+OPAL, the latent-action env wrapper) calls them instead of touching the netw
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import serialization, struct
 
 from opal_jax.agents import opal as _opal
@@ -31,6 +33,17 @@ from opal_jax.errors import CheckpointError
 from opal_jax.nets.distributions import DiagGaussian
 
 _FORMAT = "opal_jax.primitives/1"
+
+
+def _digest(config: OPALConfig, state_dict: dict) -> str:
+    """sha1 of the config and of every array of a flax state dict (leaves in jax's sorted-key
+    order, so a checkpoint restored in another key order gives the same digest)."""
+    h = hashlib.sha1(json.dumps(dataclasses.asdict(config), sort_keys=True).encode())
+    for path, leaf in jax.tree_util.tree_flatten_with_path(state_dict)[0]:
+        a = np.asarray(leaf)
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
 
 
 @struct.dataclass
@@ -81,6 +94,23 @@ class Primitives:
         if not shapes_ok:
             raise CheckpointError(f"{params_path}: parameter shapes do not match {cfg_path}")
         return cls(params=jax.tree.map(jnp.asarray, params), config=config)
+
+    def fingerprint(self) -> str:
+        """A digest of the config and weights: equal to `file_fingerprint` of the directory `save`
+        writes, and different for any other weights. Run dirs record it, so a run resumes only
+        onto the primitives it started with (a path can be overwritten with other primitives)."""
+        return _digest(self.config, serialization.to_state_dict(jax.device_get(self.params)))
+
+    @staticmethod
+    def file_fingerprint(path: str) -> str:
+        """`fingerprint` of the primitives saved at `path`, read from its files without loading
+        the networks."""
+        params_path = os.path.join(path, "params.msgpack")
+        config = Primitives.load_config(path)
+        if not os.path.exists(params_path):
+            raise CheckpointError(f"{path} is not a saved Primitives directory: {params_path} is missing")
+        with open(params_path, "rb") as f:
+            return _digest(config, serialization.msgpack_restore(f.read()))
 
     @classmethod
     def from_state(cls, state: _opal.OPALState, config: OPALConfig) -> Primitives:

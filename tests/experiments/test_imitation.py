@@ -363,6 +363,29 @@ def test_a_run_cut_inside_a_phase_resumes_from_its_checkpoint_on_the_same_demos(
     assert json.loads(meta.read_text())["bc_steps"] == 40
 
 
+def test_method_dir_keeps_a_bc_opal_run_only_on_the_primitives_it_started_with(tmp_path):
+    """The --primitives path can be overwritten with other weights: their fingerprint is part of
+    the method's settings, so its checkpoints are discarded rather than resumed onto them."""
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.primitives import Primitives
+
+    ocfg = OPALConfig(obs_dim=4, act_dim=2, c=5, latent_dim=2, hidden=8, gru_layers=1)
+    prim = Primitives(params=init_params(jax.random.PRNGKey(0), ocfg), config=ocfg)
+    other = Primitives(params=init_params(jax.random.PRNGKey(1), ocfg), config=ocfg)
+    cfg = imitation.ImitationConfig(env="pointmaze-umaze", run_dir=str(tmp_path))
+
+    def kept(p):  # a checkpoint left by the call before survives this one
+        path = imitation.method_dir(cfg, "il_bc_opal", [30, 40], p)
+        survived = os.path.exists(os.path.join(path, "bc", "ckpt"))
+        os.makedirs(os.path.join(path, "bc", "ckpt"), exist_ok=True)
+        return survived
+
+    assert not kept(prim) and kept(prim)
+    assert not kept(other) and kept(other)  # other weights: emptied, then theirs is kept
+    record = json.loads((tmp_path / "pointmaze-umaze-diverse" / "il_bc_opal" / "settings.json").read_text())
+    assert record["primitives_fingerprint"] == other.fingerprint() != prim.fingerprint()
+
+
 def test_stored_demos_round_trip_and_a_torn_file_reads_as_none(tmp_path):
     rng = np.random.default_rng(0)
     demos = [{"observations": rng.normal(size=(t, 4)).astype(np.float32), "actions": rng.normal(size=(t, 2)),

@@ -254,6 +254,17 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
     assert not np.allclose(got[0.5]["critic_check"]["q"], got[2.0]["critic_check"]["q"])
     with pytest.raises(ConfigError, match="--sweep"):
         offline.resolve(offline.parse_args(["--method", "cql", "--sweep", "z_scale=1,2"]))  # raw actions stay in [-1, 1]
+    # other weights saved at the same --primitives path: the finished 'shared' run is not read back
+    # or resumed onto them; the run dir refuses, naming the record (its own pretrained set is recorded too)
+    rec = json.load(open(os.path.join(tmp_path, "runs", "cql_opal_z2", "primitives.json")))["primitives"]
+    assert len(rec) == 2 and rec[0] != rec[1]  # one set per seed
+    shutil.copytree(os.path.join(os.path.dirname(shared), "seed_1"), shared, dirs_exist_ok=True)
+    again = ["offline", "--method", "cql_opal", "--seeds", "0,1", "--tag", "shared", "--primitives", shared, "--c", "4",
+             "--latent-dim", "2", "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common,
+             "--num-updates", "10", "--eval-policy", "prior_q", "--eval-candidates", "4", "--eval-replan", "2",
+             "--results-dir", res2]
+    with pytest.raises(ConfigError, match="primitives.json.*other settings|other settings.*primitives"):
+        offline.run(offline.parse_args(again[1:]))
 
 
 @pytest.mark.slow

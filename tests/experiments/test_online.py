@@ -150,6 +150,21 @@ def test_tiny_cli_run(tmp_path):
     for name in ("sac_opal_dense_t1", "sac_bc_dense_t1"):  # each method's checkpoints and logs
         assert (tmp_path / "runs" / name / "checkpoints").is_dir()
         assert (tmp_path / "runs" / name / "online_settings.json").exists()
+    # sac_opal's run dir records its primitives; other weights saved at the same path are not
+    # this run: its results are not read back, and the run dir refuses to resume onto them
+    from opal_jax.primitives import Primitives
+
+    record = json.loads((tmp_path / "runs" / "sac_opal_dense_t1" / "primitives.json").read_text())
+    assert record == {"primitives": Primitives.file_fingerprint(prim)}
+    cfg = online.OnlineExpConfig(**TINY, methods="sac_opal,sac_bc", dataset=data, primitives=prim, out=str(out), tag="t1",
+                                 run_dir=str(tmp_path / "runs"))
+    assert online.finished_run(cfg, "sac_opal") is not None
+    old = Primitives.load(prim)
+    old.replace(params=jax.tree.map(lambda x: -x, old.params)).save(prim)
+    assert online.finished_run(cfg, "sac_opal") is None
+    with pytest.raises(ConfigError, match="other settings \\(primitives"):
+        online.main(argv)
+    assert online.finished_run(cfg, "sac_bc") is not None  # the flat method does not read the primitives
 
 
 @pytest.mark.slow

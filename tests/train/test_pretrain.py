@@ -89,6 +89,15 @@ def test_python_api_and_primitives_functions(tmp_path):
         P.Primitives.load(str(tmp_path / "nothing"))
     with pytest.raises(ConfigError):
         pt.pretrain(ds, pt.PretrainConfig(), no_such_option=1)
+    # the fingerprint: the same from memory, from the files and after loading; another weight changes it
+    fp = prim.fingerprint()
+    assert P.Primitives.file_fingerprint(path) == fp == back.fingerprint()
+    nudged = prim.replace(params=jax.tree.map(lambda x: x, prim.params))
+    nudged.params["prior"] = jax.tree.map(lambda x: x + 1e-6, nudged.params["prior"])
+    assert nudged.fingerprint() != fp
+    os.remove(os.path.join(path, "params.msgpack"))
+    with pytest.raises(CheckpointError, match="params.msgpack"):
+        P.Primitives.file_fingerprint(path)
 
 
 def test_time_limit_saves_primitives_so_far_and_resumes(tmp_path):
