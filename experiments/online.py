@@ -325,7 +325,8 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=No
 def same_primitives(cfg: OnlineExpConfig, method: str, run_dir: str) -> bool:
     """Whether sac_opal's run dir was trained on the primitives now saved at --primitives (its
     `primitives.json` against their files); True for the flat methods. A run dir without the
-    record (an older version's) counts as other primitives."""
+    record (an older version's) is not taken as finished: it resumes from its checkpoint,
+    records the primitives and evaluates again."""
     from opal_jax.envs.registry import parse_name
     from opal_jax.primitives import Primitives
 
