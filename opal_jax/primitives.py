@@ -35,6 +35,16 @@ from opal_jax.nets.distributions import DiagGaussian
 _FORMAT = "opal_jax.primitives/1"
 
 
+def _read_saved(path: str) -> tuple[OPALConfig, dict]:
+    """The config and the raw flax state dict of the primitives saved at `path` (what `load`
+    restores onto the networks and `file_fingerprint` hashes)."""
+    for name in ("config.json", "params.msgpack"):
+        if not os.path.exists(os.path.join(path, name)):
+            raise CheckpointError(f"{path} is not a saved Primitives directory: {os.path.join(path, name)} is missing")
+    with open(os.path.join(path, "params.msgpack"), "rb") as f:
+        return Primitives.load_config(path), serialization.msgpack_restore(f.read())
+
+
 def _digest(config: OPALConfig, state_dict: dict) -> str:
     """sha1 of the config and of every array of a flax state dict (leaves in jax's sorted-key
     order, so a checkpoint restored in another key order gives the same digest)."""
@@ -78,14 +88,9 @@ class Primitives:
 
     @classmethod
     def load(cls, path: str) -> Primitives:
+        config, raw = _read_saved(path)
         cfg_path, params_path = os.path.join(path, "config.json"), os.path.join(path, "params.msgpack")
-        for p in (cfg_path, params_path):
-            if not os.path.exists(p):
-                raise CheckpointError(f"{path} is not a saved Primitives directory: {p} is missing")
-        config = cls.load_config(path)
         template = jax.eval_shape(lambda: _opal.init_params(jax.random.key(0), config))
-        with open(params_path, "rb") as f:
-            raw = serialization.msgpack_restore(f.read())
         try:
             params = serialization.from_state_dict(template, raw)
             shapes_ok = jax.tree.all(jax.tree.map(lambda t, x: t.shape == jnp.shape(x), template, params))
@@ -105,12 +110,7 @@ class Primitives:
     def file_fingerprint(path: str) -> str:
         """`fingerprint` of the primitives saved at `path`, read from its files without loading
         the networks."""
-        params_path = os.path.join(path, "params.msgpack")
-        config = Primitives.load_config(path)
-        if not os.path.exists(params_path):
-            raise CheckpointError(f"{path} is not a saved Primitives directory: {params_path} is missing")
-        with open(params_path, "rb") as f:
-            return _digest(config, serialization.msgpack_restore(f.read()))
+        return _digest(*_read_saved(path))
 
     @classmethod
     def from_state(cls, state: _opal.OPALState, config: OPALConfig) -> Primitives:

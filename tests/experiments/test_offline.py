@@ -263,7 +263,7 @@ def test_cli_smoke_cql_opal_and_bc_then_table(tmp_path):
              "--latent-dim", "2", "--finetune-updates", "10", "--run-dir", str(tmp_path / "runs"), *common,
              "--num-updates", "10", "--eval-policy", "prior_q", "--eval-candidates", "4", "--eval-replan", "2",
              "--results-dir", res2]
-    with pytest.raises(ConfigError, match="primitives.json.*other settings|other settings.*primitives"):
+    with pytest.raises(ConfigError, match="other settings \\(primitives: \\["):
         offline.run(offline.parse_args(again[1:]))
 
 
