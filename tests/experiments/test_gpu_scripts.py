@@ -6,7 +6,7 @@ experiments/gpu in a temporary folder, with a `python3` that fails, so nothing i
 written in the checkout. The plan's loops of offline_antmaze.sh run with a `python3` that records
 each call and writes the files the next step reads: the flags each item gets (its tag, $ARGS_<TAG>,
 the primitives, `rest`'s seconds), EVAL_AGAIN's calls, and a second call that finds data and
-primitives in place."""
+primitives in place; online_antmaze.sh's and imitation_antmaze.sh's plans likewise."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash
 
 # the scripts' settings, dropped from the caller's environment so each test sets its own
 _SCRIPT_VARS = ("CALL_BUDGET", "INTEGRATOR", "PRETRAIN", "PRETRAIN_SEEDS", "PRETRAIN_ARGS", "PRETRAIN_NAME",
-                "PRIMITIVES", "EVAL_AGAIN",
+                "PRIMITIVES", "EVAL_AGAIN", "SEEDS",
                 "EVAL_EVERY", "OUT", "JAX_COMPILATION_CACHE_DIR")
 
 
@@ -146,6 +146,8 @@ elif cmd == ["pretrain"]:
     open(os.path.join(run, "pretrain_train.csv"), "w").close()
 elif cmd == ["imitation"]:
     print(f"[imitation] {{flag('--methods')}} success per seed [0.5, 0.5, 0.5, 0.5]")
+elif cmd == ["online"]:
+    print(f"[online] {{flag('--methods')}}: final success per seed [0.5, 0.5]")
 elif cmd == ["offline"]:
     env, name = flag("--env"), flag("--tag") if "--tag" in argv else flag("--method")
     res = os.path.join(flag("--results-dir"), env)
@@ -315,6 +317,47 @@ def test_rest_with_too_little_budget_left_is_skipped(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "cql: only" in proc.stdout and "not started" in proc.stdout
     assert not _offline_calls(calls)
+
+
+# ----------------------------------------------------------------------------- online_antmaze.sh
+@pytest.mark.parametrize("prims, plan, message", [
+    ("sac_opal:dense:60", None, "plan, e.g."),  # the primitives word left out: the plan is not taken for them
+    ("no/such/dir", "sac_opal:dense:60", "needs saved primitives: no/such/dir has no config.json"),
+    ("prims", "sac_opal,sac:dense:60", "give sac_opal, sac or sac_bc, one method a run"),
+    ("prims", "sac:desne:60", "the reward is sparse or dense"),
+    ("prims", "sac:dense:sixty", "give the run's seconds"),
+    ("prims", "sac:dense:60 sac_bc:sparse:0", "give the run's seconds"),
+])
+def test_online_bad_plans_exit_before_setup(tmp_path, prims, plan, message):
+    """An empty primitives word (`$P` of a failed pretraining) must not shift the plan into its
+    place and run a default plan: the plan is required, and sac_opal needs saved primitives."""
+    (tmp_path / "prims").mkdir(parents=True, exist_ok=True)
+    _install_scripts(tmp_path, {"python3": "#!/bin/sh\necho stub python3 \"$@\"\nexit 1\n"})
+    proc = subprocess.run(["bash", "experiments/gpu/online_antmaze.sh", prims, *([plan] if plan else [])],
+                          cwd=tmp_path, env=_script_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    assert message in proc.stdout + proc.stderr
+    assert "stub python3" not in proc.stdout
+    assert not (tmp_path / "out").exists()
+
+
+def test_online_plan_runs_each_method_with_its_flags_and_seeds(tmp_path):
+    """sac_opal gets the primitives and its update ratio, the 4th field's flags come last (tyro:
+    the last wins), sac reads no dataset, and SEEDS reaches every run's --seeds."""
+    (tmp_path / "prims").mkdir()
+    (tmp_path / "prims" / "config.json").write_text("{}")
+    plan = "sac_opal:dense:100:--updates-per-step,2048,--tag,u2048 sac:sparse:90"
+    proc, calls = run_recorded(tmp_path, plan, "online_antmaze.sh", ("prims",), SEEDS="4,5,6,7")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    runs = [c for c in calls if c[:3] == ["-m", "opal_jax", "online"]]
+    assert [(_value(c, "--methods"), _value(c, "--reward"), _value(c, "--time-limit")) for c in runs] == [
+        ("sac_opal", "dense", "100"), ("sac", "sparse", "90")]
+    opal, flat = runs
+    assert _value(opal, "--primitives") == "prims" and "--primitives" not in flat
+    assert opal[-4:] == ["--updates-per-step", "2048", "--tag", "u2048"]
+    assert [_value(c, "--seeds") for c in runs] == ["4,5,6,7"] * 2
+    assert [c for c in calls if c[2:4] == ["data", "generate"]] == []  # sac_opal and sac read no dataset here
+    assert "online.tgz" in os.listdir(tmp_path / "out")
 
 
 # ----------------------------------------------------------------------------- imitation_antmaze.sh
