@@ -41,8 +41,15 @@ def _read_saved(path: str) -> tuple[OPALConfig, dict]:
     for name in ("config.json", "params.msgpack"):
         if not os.path.exists(os.path.join(path, name)):
             raise CheckpointError(f"{path} is not a saved Primitives directory: {os.path.join(path, name)} is missing")
-    with open(os.path.join(path, "params.msgpack"), "rb") as f:
-        return Primitives.load_config(path), serialization.msgpack_restore(f.read())
+    config, params_path = Primitives.load_config(path), os.path.join(path, "params.msgpack")
+    with open(params_path, "rb") as f:
+        try:  # a truncated or overwritten file: msgpack's errors are ValueErrors
+            raw = serialization.msgpack_restore(f.read())
+        except (ValueError, TypeError) as e:
+            raise CheckpointError(f"{params_path} is not a readable parameter file ({e}); save the primitives again") from e
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{params_path} holds a {type(raw).__name__}, not the networks' parameters")
+    return config, raw
 
 
 def _digest(config: OPALConfig, state_dict: dict) -> str:
@@ -81,7 +88,10 @@ class Primitives:
         if not os.path.exists(cfg_path):
             raise CheckpointError(f"{path} is not a saved Primitives directory: {cfg_path} is missing")
         with open(cfg_path) as f:
-            meta = json.load(f)
+            try:
+                meta = json.load(f)
+            except ValueError as e:
+                raise CheckpointError(f"{cfg_path} is not valid JSON ({e})") from e
         if meta.get("format") != _FORMAT:
             raise CheckpointError(f"{cfg_path}: unknown format {meta.get('format')!r}, expected {_FORMAT!r}")
         return OPALConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()})

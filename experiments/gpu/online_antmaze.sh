@@ -43,11 +43,13 @@ for job in $PLAN; do
   IFS=: read -r methods reward t extra <<< "$job"
   extra=${extra//,/ }; tag=$(sed -n 's/.*--tag \([^ ]*\).*/_\1/p' <<< "$extra")
   case $methods in
-    sac_opal) ARGS="--primitives $PRIM --env-steps ${OPAL_STEPS:-2500000} --num-envs 1024 --updates-per-step 256 --learning-starts 20000";;
-    sac) ARGS="--env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;  # reads no dataset
-    *) ensure_data "$ENV"
-       ARGS="--dataset $DATA --env-steps ${FLAT_STEPS:-2500000} --num-envs 1024 --updates-per-step 16";;
+    sac_opal) U=256; ARGS="--primitives $PRIM --env-steps ${OPAL_STEPS:-2500000} --num-envs 1024 --learning-starts 20000";;
+    sac) U=16; ARGS="--env-steps ${FLAT_STEPS:-2500000} --num-envs 1024";;  # reads no dataset
+    *) ensure_data "$ENV"; U=16
+       ARGS="--dataset $DATA --env-steps ${FLAT_STEPS:-2500000} --num-envs 1024";;
   esac
+  # the default updates per loop step, unless the job gives its own (the recorded command then has one)
+  [[ " $extra " == *" --updates-per-step "* ]] || ARGS="$ARGS --updates-per-step $U"
   timeout $(( t + 120 )) python3 -m opal_jax online $COMMON --reward "$reward" --methods "$methods" $ARGS \
     --time-limit "$t" $extra >> "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" 2>&1
   grep -vE "warp|^\s*$" "runs/gpu/logs/online_${methods//,/_}_$reward$tag.log" | tail -4

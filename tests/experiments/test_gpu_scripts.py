@@ -355,6 +355,8 @@ def test_online_plan_runs_each_method_with_its_flags_and_seeds(tmp_path):
     opal, flat = runs
     assert _value(opal, "--primitives") == "prims" and "--primitives" not in flat
     assert opal[-4:] == ["--updates-per-step", "2048", "--tag", "u2048"]
+    # the job's own updates per loop step replace the default (one flag in the recorded command)
+    assert opal.count("--updates-per-step") == 1 and _value(flat, "--updates-per-step") == "16"
     assert [_value(c, "--seeds") for c in runs] == ["4,5,6,7"] * 2
     assert [c for c in calls if c[2:4] == ["data", "generate"]] == []  # sac_opal and sac read no dataset here
     assert "online.tgz" in os.listdir(tmp_path / "out")

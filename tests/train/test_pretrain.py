@@ -95,6 +95,19 @@ def test_python_api_and_primitives_functions(tmp_path):
     nudged = prim.replace(params=jax.tree.map(lambda x: x, prim.params))
     nudged.params["prior"] = jax.tree.map(lambda x: x + 1e-6, nudged.params["prior"])
     assert nudged.fingerprint() != fp
+    # a cut-short or overwritten file is a CheckpointError that names it, from both readers
+    with open(os.path.join(path, "params.msgpack"), "rb") as f:
+        blob = f.read()
+    for bad in (blob[: len(blob) // 2], b"\x01"):
+        with open(os.path.join(path, "params.msgpack"), "wb") as f:
+            f.write(bad)
+        for read in (P.Primitives.file_fingerprint, P.Primitives.load):
+            with pytest.raises(CheckpointError, match="params.msgpack"):
+                read(path)
+    with open(os.path.join(path, "config.json"), "a") as f:
+        f.write("}")
+    with pytest.raises(CheckpointError, match="config.json is not valid JSON"):
+        P.Primitives.load_config(path)
     os.remove(os.path.join(path, "params.msgpack"))
     with pytest.raises(CheckpointError, match="params.msgpack"):
         P.Primitives.file_fingerprint(path)
