@@ -332,9 +332,7 @@ def test_online_bad_plans_exit_before_setup(tmp_path, prims, plan, message):
     """An empty primitives word (`$P` of a failed pretraining) must not shift the plan into its
     place and run a default plan: the plan is required, and sac_opal needs saved primitives."""
     (tmp_path / "prims").mkdir(parents=True, exist_ok=True)
-    _install_scripts(tmp_path, {"python3": "#!/bin/sh\necho stub python3 \"$@\"\nexit 1\n"})
-    proc = subprocess.run(["bash", "experiments/gpu/online_antmaze.sh", prims, *([plan] if plan else [])],
-                          cwd=tmp_path, env=_script_env(tmp_path), capture_output=True, text=True, timeout=60)
+    proc = run_plan(tmp_path, plan, "online_antmaze.sh", (prims,)) if plan else run_plan(tmp_path, prims, "online_antmaze.sh", ())
     assert proc.returncode != 0, proc.stdout + proc.stderr
     assert message in proc.stdout + proc.stderr
     assert "stub python3" not in proc.stdout
