@@ -462,8 +462,9 @@ def run_method(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=None, d
         **sampled, **flipped,
         "eval_episodes": cfg.eval_episodes,
         "train_curves": {k: [[r[k] for r in train_rows if r["run"] == i] for i in range(len(seeds))]
-                         for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior")
-                         if train_rows and k in train_rows[0]},
+                         for k in ("env_steps", "return", "success", "critic_loss", "alpha", "kl_prior",
+                                   "finished", "successes", "success_steps")
+                         if train_rows and all(k in r for r in train_rows)},
         "iterations": iterations, "iterations_done": int(res.steps_done), "resumed_from": int(res.resumed_from),
         "run_dir": run_dir,
         "stopped_by_time_limit": bool(res.steps_done < iterations), "updates_per_second": res.steps_per_second,

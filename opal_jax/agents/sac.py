@@ -329,7 +329,9 @@ class OnlineState:
     over steps would weigh a step with one quick success like a step with a thousand
     synchronised time-outs, and report near 100 % for a policy that rarely succeeds.) Until the
     first time-outs, one horizon in, only episodes that ended early count, so the early values
-    lean toward quick successes (or quick failures): read learning from the evaluations."""
+    lean toward quick successes (or quick failures): read learning from the evaluations, or
+    from the step's plain counts `finished` / `successes` (and `success_steps`, their summed
+    lengths), whose sums over any window give its exact rate."""
     episodes: jax.Array
 
 
@@ -442,8 +444,14 @@ def make_online_fns(env: Any, sac_cfg: SACConfig, cfg: OnlineConfig, *,
             transitions=state.transitions + n, episode_return=jnp.where(done, 0.0, ep_ret),
             recent_return=recent_return, recent_success=recent_success, recent_episodes=recent_episodes,
             episodes=state.episodes + n_done)
+        won = done & (success > 0)
         metrics = {**m, "env_steps": new_state.env_steps, "return": recent_return * per_episode,
-                   "success": recent_success * per_episode, "reward": jnp.mean(nxt.reward)}
+                   "success": recent_success * per_episode, "reward": jnp.mean(nxt.reward),
+                   # plain counts per loop step: over any window of rows, sum(successes) /
+                   # sum(finished) is that window's exact per-episode success rate
+                   "finished": n_done.astype(jnp.float32), "successes": jnp.sum(won).astype(jnp.float32)}
+        if "steps" in nxt.info:  # EpisodeWrapper's count: how long the successful episodes took
+            metrics["success_steps"] = jnp.sum(jnp.where(won, nxt.info["steps"], 0)).astype(jnp.float32)
         return new_state, metrics
 
     return init_fn, step_fn

@@ -144,7 +144,8 @@ class Lottery:
     """Each episode is a win (2 %: success at its first step) or runs to a 10-step time-out
     (success 0), whatever the action. Per episode the success rate is 2 %. The time-outs of
     envs started together stay in step (as antmaze's do when success is rare), so most steps
-    finish only wins: an average over steps would read near 100 %."""
+    finish only wins: an average over steps would read near 100 %. info['steps'] counts the
+    episode's steps, as EpisodeWrapper's does."""
 
     action_size = 1
     observation_size = 1
@@ -152,13 +153,13 @@ class Lottery:
     def reset(self, key):
         win = (jax.random.uniform(key) < 0.02).astype(jnp.float32)
         return S(win, jnp.zeros(1), jnp.zeros(()), jnp.zeros(()), {"success": jnp.zeros(())},
-                 {"t": jnp.zeros(()), "truncation": jnp.zeros(())})
+                 {"steps": jnp.zeros((), jnp.int32), "truncation": jnp.zeros(())})
 
     def step(self, s, a):
-        t = s.info["t"] + 1
+        t = s.info["steps"] + 1
         done = jnp.maximum(s.data, (t >= 10).astype(jnp.float32))
         return s.replace(reward=s.data, done=done, metrics={"success": s.data},
-                         info={"t": t, "truncation": done * (1.0 - s.data)})
+                         info={"steps": t, "truncation": done * (1.0 - s.data)})
 
 
 def run_online(env, steps, cfg, online, hp=None, seed=0):
@@ -211,3 +212,9 @@ def test_training_success_is_a_per_episode_rate():
     # ~2 500 episodes in the ~100 steps the statistic covers: the rate's std is ~0.003
     assert abs(float(m["success"][-1]) - 0.02) < 0.012, float(m["success"][-1])
     assert abs(float(m["return"][-1]) - 0.02) < 0.012  # reward 1 only on a win
+    # the plain counts: every episode once, whatever the window; a win ends at its first step
+    wins, finished = float(np.sum(m["successes"])), float(np.sum(m["finished"]))
+    assert finished > 10_000 and abs(wins / finished - 0.02) < 0.004, (wins, finished)
+    assert float(np.sum(m["success_steps"])) == wins
+    timeouts_at = np.flatnonzero(np.asarray(m["finished"]) > 100)  # the synchronised waves
+    assert timeouts_at[0] == 9 and np.all(np.diff(timeouts_at) % 10 == 0), timeouts_at[:5]

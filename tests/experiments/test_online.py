@@ -145,6 +145,10 @@ def test_tiny_cli_run(tmp_path):
         assert steps[0, -1] <= r["iterations"] * 4 * transitions_per_step
         assert steps[0, -1] >= 0.5 * r["iterations"] * 4 * transitions_per_step
         assert np.all(np.isfinite(r["train_curves"]["critic_loss"]))
+        # the episode counts per loop step (means over each logged window): wins among the
+        # finished episodes, each win at least one low-level step long
+        tc = {k: np.asarray(r["train_curves"][k]) for k in ("finished", "successes", "success_steps")}
+        assert np.all(tc["successes"] <= tc["finished"]) and np.all(tc["success_steps"] >= tc["successes"])
     assert (out / "pointmaze-umaze-diverse" / "online_dense_t1.png").exists()
     assert not (out / "pointmaze-umaze-diverse" / "sac_opal_dense.json").exists()  # the tag names the files
     for name in ("sac_opal_dense_t1", "sac_bc_dense_t1"):  # each method's checkpoints and logs
