@@ -45,6 +45,7 @@ from experiments.imitation import (
     load_dataset_for,
     make_seed_evaluator,
     parse_seeds,
+    primitives_c,
     result_path,
     write_results,
 )
@@ -71,8 +72,14 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
     """Low-level env steps per seed (paper: 2.5e6 medium, 17.5e6 large)."""
     num_envs: int = 1024
     """Parallel envs per seed."""
-    updates_per_step: int = 16
-    """SAC updates per loop step (one action in each of num_envs envs)."""
+    updates_per_env_step: float = 0.2
+    """SAC updates per low-level env step, the same for every method of the call: a method makes
+    round(this x num_envs x its env steps per transition) updates per loop step, c per latent
+    transition for sac_opal. 0.2 is what SAC+OPAL's 83-86.5 % dense on antmaze-medium used
+    (2 048 per loop step at 1 024 envs and c = 10; the flat methods then make 205)."""
+    updates_per_step: int | None = None
+    """SAC updates per loop step (one action in each of num_envs envs), for every method alike;
+    given, it replaces --updates-per-env-step."""
     batch_size: int = 256
     """SAC batch."""
     buffer_size: int = 1_000_000
@@ -141,8 +148,10 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
             raise ConfigError(f"--reward must be 'sparse' or 'dense', got {self.reward!r}")
         if self.checkpoint_every < 0:
             raise ConfigError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
+        if not (math.isfinite(self.updates_per_env_step) and self.updates_per_env_step > 0):
+            raise ConfigError(f"--updates-per-env-step must be > 0, got {self.updates_per_env_step}")
         for name in ("env_steps", "num_envs", "updates_per_step", "evals", "log_every"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.time_limit < 0:
             raise ConfigError(f"--time-limit must be >= 0 seconds, got {self.time_limit}")
@@ -169,6 +178,14 @@ class OnlineExpConfig(DataAndPrimitivesConfig):
             warnings.warn(f"--flip-terminal {self.flip_terminal:g} is above the return of never reaching the goal "
                           f"(~{never:g} with the {self.reward} reward, gamma {self.gamma:g}): an early flip is worth "
                           f"more to the critic than an upright failure", stacklevel=3)
+
+    def loop_updates(self, steps_per_transition: int) -> int:
+        """SAC updates per loop step of a method whose transitions take `steps_per_transition`
+        env steps (c for sac_opal, 1 flat): --updates-per-step if given, else from
+        --updates-per-env-step (at least 1)."""
+        if self.updates_per_step is not None:
+            return int(self.updates_per_step)
+        return max(1, round(self.updates_per_env_step * self.num_envs * steps_per_transition))
 
     def result_name(self, method: str) -> str:
         return f"{method}_{self.reward}" + (f"_{self.tag}" if self.tag else "")
@@ -198,9 +215,9 @@ def build(cfg: OnlineExpConfig, method: str, prim=None):
     sac_cfg = sac.SACConfig(obs_dim=base.observation_size, action_dim=prim.latent_dim if latent else base.action_size,
                             squash=not latent, actor_hidden=tuple(cfg.actor_hidden),
                             critic_hidden=tuple(cfg.critic_hidden), batch_size=cfg.batch_size)
-    fns = _online_fns(env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg), hp,
-                      (prim.c, prim.latent_dim) if latent else None, integrator, cfg.flip_terminal)
     steps_per_transition = prim.c if latent else 1
+    fns = _online_fns(env_name, cfg.reward, method, sac_cfg, _online_cfg(cfg, steps_per_transition), hp,
+                      (prim.c, prim.latent_dim) if latent else None, integrator, cfg.flip_terminal)
     iterations = math.ceil(cfg.env_steps / (cfg.num_envs * steps_per_transition))
     return (*fns, prim if latent else None, sac_cfg, iterations)
 
@@ -240,11 +257,11 @@ def _online_fns(env_name: str, reward: str, method: str, sac_cfg, online_cfg, hp
         prior_fn_of=lambda data: (lambda obs: P.prior(data, obs)))
 
 
-def _online_cfg(cfg: OnlineExpConfig):
+def _online_cfg(cfg: OnlineExpConfig, steps_per_transition: int):
     from opal_jax.agents import sac
 
     return sac.OnlineConfig(num_envs=cfg.num_envs, buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
-                            updates_per_step=cfg.updates_per_step, gamma=cfg.gamma)
+                            updates_per_step=cfg.loop_updates(steps_per_transition), gamma=cfg.gamma)
 
 
 @functools.lru_cache(maxsize=8)
@@ -288,11 +305,21 @@ def _latent_policy(sac_cfg, c, deterministic=True):
 
 
 # settings that do not enter the training state: a run dir resumes under any of them
+# (--updates-per-env-step enters through the method's resolved updates_per_step, `method_config`)
 _NOT_TRAINING = ("methods", "evals", "eval_episodes", "eval_horizon", "eval_sampled", "time_limit", "out",
-                 "run_dir", "checkpoint_every", "resume", "progress")
+                 "run_dir", "checkpoint_every", "resume", "progress", "updates_per_env_step")
 # settings that change neither the trained state nor its evaluation: a finished run called again
 # under any of them is skipped (`finished_run`)
-_NOT_RESULTS = ("methods", "time_limit", "checkpoint_every", "resume", "progress")
+_NOT_RESULTS = ("methods", "time_limit", "checkpoint_every", "resume", "progress", "updates_per_env_step")
+
+
+def method_config(cfg: OnlineExpConfig, method: str, c: int | None = None) -> dict:
+    """`cfg` as a dict with `updates_per_step` resolved for `method` (sac_opal: primitives of
+    length `c`): what its run dir and results file record, so a run is the same run whether its
+    updates came from --updates-per-step or --updates-per-env-step."""
+    if method == "sac_opal" and c is None:
+        raise ConfigError("method_config: sac_opal's updates per loop step depend on the primitives' c")
+    return {**dataclasses.asdict(cfg), "updates_per_step": cfg.loop_updates(c if method == "sac_opal" else 1)}
 
 
 def method_run_dir(cfg: OnlineExpConfig, method: str) -> str:
@@ -313,7 +340,8 @@ def prepare_run_dir(cfg: OnlineExpConfig, method: str, seeds: list[int], prim=No
     run_dir = method_run_dir(cfg, method)
     if not cfg.resume and os.path.isdir(run_dir):
         shutil.rmtree(run_dir)
-    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_TRAINING}
+    settings = {k: v for k, v in method_config(cfg, method, prim.c if prim is not None else None).items()
+                if k not in _NOT_TRAINING}
     settings.update(method=method, seeds=list(seeds))
     hint = "use another --tag or --run-dir, or --no-resume to start it again"
     check_settings(run_dir, settings, name="online_settings.json", hint=hint)
@@ -353,8 +381,9 @@ def finished_run(cfg: OnlineExpConfig, method: str) -> dict | None:
     run_dir = method_run_dir(cfg, method)
     if not saved_steps(run_dir) or not same_primitives(cfg, method, run_dir):
         return None
-    return stored_result(result_path(cfg.out, parse_name(cfg.env).dataset_name, cfg.result_name(method)),
-                         dataclasses.asdict(cfg), _NOT_RESULTS,
+    env_id = parse_name(cfg.env).dataset_name
+    c = primitives_c(cfg.primitive_settings(env_id)) if method == "sac_opal" else None
+    return stored_result(result_path(cfg.out, env_id, cfg.result_name(method)), method_config(cfg, method, c), _NOT_RESULTS,
                          done=lambda r: r.get("run_dir") == run_dir and r.get("method") == method
                          and int(r.get("iterations_done", -1)) >= int(r.get("iterations", 0)) > 0)
 
@@ -516,7 +545,8 @@ def run(cfg: OnlineExpConfig, argv: list[str] | None = None) -> dict[str, str]:
         prim = get_primitives(cfg.primitive_settings(env_id), dataset, cfg.progress)
     for method in methods:
         r = run_method(cfg, method, seeds, prim, dataset)
-        r.update(env=env_id, config=dataclasses.asdict(cfg), device=device_name(),
+        r.update(env=env_id, config=method_config(cfg, method, prim.c if method == "sac_opal" else None),
+                 device=device_name(),
                  integrator=integrator_label(cfg.env, cfg.physics(cfg.env)),
                  command="python -m opal_jax online " + " ".join(shlex.quote(a) for a in (argv or [])))
         results[method] = r

@@ -36,6 +36,30 @@ def test_bad_config():
     assert online.OnlineExpConfig(reward="sparse").result_name("sac") == "sac_sparse"
 
 
+def test_updates_per_env_step_gives_every_method_the_same_updates_per_env_step():
+    """The default 0.2 per env step: SAC+OPAL's 2 048 per loop step of 1 024 latent transitions
+    of c = 10 steps (the antmaze runs' setting), 205 for the flat methods; --updates-per-step
+    replaces it for every method; the record holds the resolved number either way."""
+    cfg = online.OnlineExpConfig(num_envs=1024)
+    assert (cfg.loop_updates(10), cfg.loop_updates(1)) == (2048, 205)
+    assert online.OnlineExpConfig(num_envs=64).loop_updates(10) == 128  # PointMaze's 97.2 % run
+    assert online.OnlineExpConfig(num_envs=2, updates_per_env_step=0.01).loop_updates(1) == 1  # at least one
+    fixed = online.OnlineExpConfig(num_envs=1024, updates_per_step=16)
+    assert (fixed.loop_updates(10), fixed.loop_updates(1)) == (16, 16)
+    same = online.OnlineExpConfig(num_envs=1024, updates_per_step=2048)
+    assert online.method_config(cfg, "sac_opal", 10)["updates_per_step"] == 2048
+    strip = lambda d: {k: v for k, v in d.items() if k not in online._NOT_RESULTS}  # noqa: E731
+    assert strip(online.method_config(cfg, "sac_opal", 10)) == strip(online.method_config(same, "sac_opal", 10))
+    assert online.method_config(cfg, "sac", None)["updates_per_step"] == 205
+    with pytest.raises(ConfigError, match="c"):
+        online.method_config(cfg, "sac_opal")
+    for bad in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="updates-per-env-step"):
+            online.OnlineExpConfig(updates_per_env_step=bad)
+    with pytest.raises(ConfigError, match="updates-per-step"):
+        online.OnlineExpConfig(updates_per_step=0)
+
+
 def test_flip_terminal_is_checked_and_warns_above_the_return_of_never_reaching_the_goal():
     from opal_jax.envs.maps import get_maze
 
