@@ -8,6 +8,9 @@
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 #     --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux2014_x86_64 -d .whl \
 #     mujoco==3.17.0 mujoco-mjx==3.17.0 trimesh glfw pyopengl tyro==1.0.17 docstring-parser typeguard shtab tensorboardX
+# pyopengl (3 MB) is for rendering only (mujoco imports it optionally; `import mujoco, mujoco.mjx`
+# works without it): leave it out of .whl when a set of primitives (11 MB) travels in .whl too,
+# or the tree (18 MiB tracked) goes over the 64 MiB a call may carry.
 T0=$(date +%s)
 since() { echo "$(( $(date +%s) - T0 ))"; }
 mkdir -p "$OUT" data runs/gpu/logs
