@@ -214,21 +214,43 @@ class PrimitiveSettings:
     seed: int = 0
 
 
+def saved_primitives_at(path: str) -> bool:
+    """Whether `path` holds a saved set of primitives (its config.json). False for a missing or
+    empty directory: the caller pre-trains into it. Any other directory or file is refused: it
+    is not a set, and pre-training would write one into it (typically `.../primitives`, the
+    pretraining run's folder of per-seed sets, given for one set, `.../primitives/seed_0`)."""
+    if os.path.exists(os.path.join(path, "config.json")):
+        return True
+    if not os.path.exists(path) or (os.path.isdir(path) and not os.listdir(path)):
+        return False
+    if not os.path.isdir(path):
+        raise ConfigError(f"--primitives {path} is a file, not a saved set of primitives (a directory "
+                          "with config.json and params.msgpack)")
+    entries = sorted(os.listdir(path))
+    sets = [e for e in entries if os.path.exists(os.path.join(path, e, "config.json"))]
+    hint = (f"; it holds the sets {', '.join(sets[:4])}{' ...' if len(sets) > 4 else ''}: give one of them, "
+            f"e.g. --primitives {os.path.join(path, sets[0])}") if sets else \
+        f"; it holds {', '.join(entries[:4])}{' ...' if len(entries) > 4 else ''}"
+    raise ConfigError(f"--primitives {path} has no saved primitives (no config.json){hint}. A missing or "
+                      "empty directory is pre-trained into; this one is left alone")
+
+
 def primitives_c(settings: PrimitiveSettings) -> int:
     """The c of the primitives `get_primitives(settings)` returns, without loading or training
     them: the saved set's, else the c pretraining would use."""
     from opal_jax.primitives import Primitives
 
-    if os.path.exists(os.path.join(settings.path, "config.json")):
+    if saved_primitives_at(settings.path):
         return int(Primitives.load_config(settings.path).c)
     return int(settings.c)
 
 
 def get_primitives(settings: PrimitiveSettings, dataset_fn, progress: bool = True):
-    """Load `settings.path`, or pre-train OPAL on `dataset_fn()` (one seed) and save it there."""
+    """Load `settings.path`, or pre-train OPAL on `dataset_fn()` (one seed) and save it there
+    (when the path is missing or an empty directory; `saved_primitives_at` refuses any other)."""
     from opal_jax.primitives import Primitives
 
-    if os.path.exists(os.path.join(settings.path, "config.json")):
+    if saved_primitives_at(settings.path):
         prim = Primitives.load(settings.path)
         print(f"[primitives] loaded {settings.path} (c={prim.c}, dim z={prim.latent_dim})")
         return prim
@@ -427,7 +449,9 @@ class DataAndPrimitivesConfig:
     data_seed: int = 0
     """Seed of that collection."""
     primitives: str | None = None
-    """Saved Primitives directory (default runs/<env>-diverse/primitives); pre-trained there if missing."""
+    """Saved Primitives directory (default runs/<env>-diverse/primitives); pre-trained there if missing
+    or empty (any other directory without config.json is refused, e.g. a pretraining run's folder of
+    per-seed sets)."""
     c: int = 10
     """Primitive length (pre-training only)."""
     latent_dim: int = 8

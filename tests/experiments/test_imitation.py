@@ -409,3 +409,37 @@ def test_stored_demos_round_trip_and_a_torn_file_reads_as_none(tmp_path):
     assert p == imitation.demos_path(dataclasses.replace(cfg, bc_steps=1, methods="bc"), None)  # not demo settings
     assert p != imitation.demos_path(dataclasses.replace(cfg, demo_extend=3), None)
     assert p != imitation.demos_path(cfg, "RK4")
+
+
+def test_primitives_path_is_loaded_pretrained_into_when_missing_or_empty_and_refused_otherwise(tmp_path):
+    """`--primitives` names one saved set. A missing or empty directory is pre-trained into; a
+    pretraining run's folder of per-seed sets (or any other non-empty directory, or a file) is
+    refused before any pretraining, naming the sets it holds."""
+    from opal_jax.agents.opal import OPALConfig, init_params
+    from opal_jax.primitives import Primitives
+
+    ocfg = OPALConfig(obs_dim=4, act_dim=2, c=5, latent_dim=2, hidden=8, gru_layers=1)
+    run = tmp_path / "pretrain" / "primitives"
+    Primitives(params=init_params(jax.random.PRNGKey(0), ocfg), config=ocfg).save(str(run / "seed_0"))
+
+    def no_data():
+        raise AssertionError("pretraining was started")
+
+    settings = lambda p: imitation.PrimitiveSettings(path=str(p), c=10)
+    assert imitation.get_primitives(settings(run / "seed_0"), no_data, progress=False).c == 5
+    assert imitation.primitives_c(settings(run / "seed_0")) == 5
+    assert not imitation.saved_primitives_at(str(tmp_path / "missing"))
+    (tmp_path / "empty").mkdir()
+    assert not imitation.saved_primitives_at(str(tmp_path / "empty"))
+    assert imitation.primitives_c(settings(tmp_path / "empty")) == 10  # what pretraining would use
+    with pytest.raises(ConfigError, match=r"holds the sets seed_0: give one of them, e\.g\. --primitives .*seed_0"):
+        imitation.get_primitives(settings(run), no_data, progress=False)
+    with pytest.raises(ConfigError, match="holds the sets seed_0"):
+        imitation.primitives_c(settings(run))
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("x")
+    with pytest.raises(ConfigError, match="has no saved primitives .*holds notes.txt"):
+        imitation.get_primitives(settings(tmp_path / "other"), no_data, progress=False)
+    with pytest.raises(ConfigError, match="is a file"):
+        imitation.get_primitives(settings(tmp_path / "other" / "notes.txt"), no_data, progress=False)
+    assert sorted(os.listdir(run)) == ["seed_0"]  # nothing was written into the refused folder
