@@ -331,7 +331,10 @@ class OnlineState:
     first time-outs, one horizon in, only episodes that ended early count, so the early values
     lean toward quick successes (or quick failures): read learning from the evaluations, or
     from the step's plain counts `finished` / `successes` (and `success_steps`, their summed
-    lengths), whose sums over any window give its exact rate."""
+    lengths), whose sums over any window give its exact rate. The trainer logs every metric as
+    its mean over each `log_every` chunk of steps: a count's row times log_every is the chunk's
+    sum, and a row of 'success' holding a time-out step averages it with the steps before it
+    (nine steps at 1.0 and one near 0 read 0.90)."""
     episodes: jax.Array
 
 
