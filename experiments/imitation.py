@@ -226,11 +226,13 @@ def saved_primitives_at(path: str) -> bool:
     if not os.path.isdir(path):
         raise ConfigError(f"--primitives {path} is a file, not a saved set of primitives (a directory "
                           "with config.json and params.msgpack)")
+    listed = lambda names: ", ".join(names[:4]) + (" ..." if len(names) > 4 else "")
     entries = sorted(os.listdir(path))
     sets = [e for e in entries if os.path.exists(os.path.join(path, e, "config.json"))]
-    hint = (f"; it holds the sets {', '.join(sets[:4])}{' ...' if len(sets) > 4 else ''}: give one of them, "
-            f"e.g. --primitives {os.path.join(path, sets[0])}") if sets else \
-        f"; it holds {', '.join(entries[:4])}{' ...' if len(entries) > 4 else ''}"
+    if sets:
+        hint = f"; it holds the sets {listed(sets)}: give one of them, e.g. --primitives {os.path.join(path, sets[0])}"
+    else:
+        hint = f"; it holds {listed(entries)}"
     raise ConfigError(f"--primitives {path} has no saved primitives (no config.json){hint}. A missing or "
                       "empty directory is pre-trained into; this one is left alone")
 
